@@ -1,0 +1,165 @@
+"""The avatar: a frictionless sphere that moves, turns, looks, jumps and crouches.
+
+Degrees of freedom: slides along world x, y, z and a hinge about z (yaw), in that order,
+so qpos is (x, y, z, yaw) in the world frame. Ground movement goes through velocity
+actuators: force = kv (v_target - v), capped, which gives the paper's inertia (with no
+input the speed decays as exp(-t / SPEED_TIME_CONSTANT)). Turning sets the yaw rate
+directly; looking only tilts the first-person camera (the LIDAR covers the whole sphere).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from dm_control import composer, mjcf
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.arenas.goalcycle_arena import (
+    AVATAR_BITS, GROUP_HIDDEN, GROUP_SENSED, GROUP_UNSENSED, WORLD_BITS)
+
+FOCAL_RGBA = (0.15, 0.35, 0.95, 1.0)    # the paper's blue agent
+COPLAYER_RGBA = (0.90, 0.15, 0.15, 1.0)  # and its red expert
+
+
+class Avatar(composer.Entity):
+    """One player's body. Per-episode state (crouch, pitch) lives in `AvatarState`."""
+
+    def _build(self, name: str, rgba=FOCAL_RGBA):
+        self._mjcf_root = mjcf.RootElement(model=name)
+        body = self._mjcf_root.worldbody.add("body", name="body")
+        self.joints = [
+            body.add("joint", name="x", type="slide", axis=(1, 0, 0)),
+            body.add("joint", name="y", type="slide", axis=(0, 1, 0)),
+            body.add("joint", name="z", type="slide", axis=(0, 0, 1)),
+            body.add("joint", name="yaw", type="hinge", axis=(0, 0, 1)),
+        ]
+        for joint in self.joints:
+            joint.armature = 0.0
+            joint.damping = 0.0
+        self.body = body
+        # priority makes the sphere's frictionless condim=1 win in every contact.
+        self.geom = body.add("geom", name="sphere", type="sphere", size=(dims.AVATAR_RADIUS,),
+                             mass=dims.AVATAR_MASS, rgba=rgba, condim=1, priority=1,
+                             contype=AVATAR_BITS, conaffinity=WORLD_BITS | AVATAR_BITS,
+                             group=GROUP_SENSED)
+        # A small nose shows which way the avatar faces; it is not sensed and never collides.
+        self.nose = body.add("geom", name="nose", type="sphere", size=(0.12,),
+                             pos=(dims.AVATAR_RADIUS * 0.9, 0, 0.15), rgba=(1, 1, 1, 1),
+                             mass=0.0, contype=0, conaffinity=0, group=GROUP_UNSENSED)
+        # Cameras look along their local -z: these look along the body's +x.
+        self.first_person = body.add("camera", name="first_person", pos=(0.0, 0, 0.2),
+                                     xyaxes=(0, -1, 0, 0, 0, 1), fovy=75)
+        self.third_person = body.add("camera", name="third_person", pos=(-5.0, 0, 2.5),
+                                     xyaxes=(0, -1, 0, 0.35, 0, 0.94), fovy=60)
+        kv = dims.AVATAR_MASS / dims.SPEED_TIME_CONSTANT
+        force = dims.AVATAR_MASS * dims.MAX_DRIVE_ACCEL
+        self.drives = [
+            self._mjcf_root.actuator.add(
+                "velocity", name=f"drive_{axis}", joint=joint, kv=kv,
+                ctrlrange=(-dims.MAX_SPEED, dims.MAX_SPEED), ctrllimited=True,
+                forcerange=(-force, force), forcelimited=True)
+            for axis, joint in zip("xy", self.joints[:2])]
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+
+class AvatarHandles:
+    """Integer indices into the compiled model for one avatar, looked up once.
+
+    The per-step code indexes numpy views with these instead of binding by name.
+    """
+
+    def __init__(self, physics, avatar: Avatar):
+        bind = physics.bind
+        self.body_id = bind(avatar.body).element_id
+        self.geom_id = bind(avatar.geom).element_id
+        self.nose_id = bind(avatar.nose).element_id
+        self.qpos = np.array([bind(j).qposadr for j in avatar.joints], dtype=np.int64).ravel()
+        self.qvel = np.array([bind(j).dofadr for j in avatar.joints], dtype=np.int64).ravel()
+        self.ctrl = np.array([bind(a).element_id for a in avatar.drives], dtype=np.int64)
+        self.first_person_cam = bind(avatar.first_person).element_id
+
+
+class AvatarState:
+    """What an avatar carries between steps beyond MuJoCo's state."""
+
+    def __init__(self):
+        self.crouched = False
+        self.pitch = 0.0
+        self.visible = True
+
+
+def set_radius(model, handles: AvatarHandles, radius: float) -> None:
+    """Resizes the collision sphere, with the bounds MuJoCo culls contacts and rays by."""
+    g = handles.geom_id
+    model.geom_size[g, 0] = radius
+    model.geom_rbound[g] = radius
+    model.geom_aabb[g] = (0, 0, 0, radius, radius, radius)
+
+
+def set_visible(model, handles: AvatarHandles, visible: bool) -> None:
+    """A hidden avatar is seen by no sensor and touches no player, but stands on the world."""
+    g = handles.geom_id
+    model.geom_group[g] = GROUP_SENSED if visible else GROUP_HIDDEN
+    model.geom_group[handles.nose_id] = GROUP_UNSENSED if visible else GROUP_HIDDEN
+    model.geom_contype[g] = AVATAR_BITS if visible else 0
+    model.geom_conaffinity[g] = (WORLD_BITS | AVATAR_BITS) if visible else WORLD_BITS
+
+
+def is_grounded(data, geom_id: int) -> bool:
+    """True when some contact of the sphere pushes it upwards (floor, log top, slope)."""
+    ncon = data.ncon
+    if ncon == 0:
+        return False
+    geoms = data.contact.geom[:ncon]
+    normal_z = data.contact.frame[:ncon, 2]  # contact normal points from geom1 to geom2
+    up = np.where(geoms[:, 1] == geom_id, normal_z, np.where(geoms[:, 0] == geom_id, -normal_z, 0.0))
+    return bool(np.any(up > 0.3))
+
+
+_UP = np.array([0.0, 0.0, 1.0])
+_SENSED_ONLY = np.array([i == GROUP_SENSED for i in range(6)], dtype=np.uint8)
+
+
+def headroom(model, data, handles: AvatarHandles, position: np.ndarray) -> float:
+    """Free height above the sphere's centre (obstacles and avatars only)."""
+    geomid = np.zeros(1, dtype=np.int32)
+    d = mujoco.mj_ray(model, data, position, _UP, _SENSED_ONLY, 1, handles.body_id, geomid)
+    return np.inf if d < 0 else d
+
+
+def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
+                 action: np.ndarray) -> None:
+    """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes."""
+    qpos, qvel = handles.qpos, handles.qvel
+    yaw = data.qpos[qpos[3]]
+    forward, strafe = action[0], action[1]
+    norm = np.hypot(forward, strafe)
+    if norm > 1.0:  # diagonal input is no faster than straight input
+        forward, strafe = forward / norm, strafe / norm
+    c, s = np.cos(yaw), np.sin(yaw)
+    data.ctrl[handles.ctrl[0]] = dims.MAX_SPEED * (c * forward - s * strafe)
+    data.ctrl[handles.ctrl[1]] = dims.MAX_SPEED * (s * forward + c * strafe)
+    data.qvel[qvel[3]] = dims.MAX_TURN_RATE * action[2]
+    state.pitch = float(np.clip(state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * action[3],
+                                -dims.MAX_PITCH, dims.MAX_PITCH))
+
+    posture = action[4]
+    drop = dims.AVATAR_RADIUS - dims.CROUCH_RADIUS
+    if posture < -dims.ACTION_THRESHOLD:
+        if not state.crouched:  # shrink and lower the centre: the feet stay put
+            state.crouched = True
+            set_radius(model, handles, dims.CROUCH_RADIUS)
+            data.qpos[qpos[2]] -= drop
+        return
+    if state.crouched:
+        position = data.qpos[qpos[:3]]
+        if headroom(model, data, handles, position) <= dims.AVATAR_RADIUS + drop + 0.05:
+            return  # something overhead: stay crouched
+        state.crouched = False
+        set_radius(model, handles, dims.AVATAR_RADIUS)
+        data.qpos[qpos[2]] += drop
+    if posture > dims.ACTION_THRESHOLD and is_grounded(data, handles.geom_id):
+        data.qvel[qvel[2]] = dims.JUMP_SPEED

@@ -1,0 +1,58 @@
+"""Physical sizes and rates shared by the world generator, the avatar and the bots.
+
+The paper gives the world's sizes but not the avatar's. These are chosen so that a
+standing avatar cannot climb a lying log without jumping, cannot jump over a pillar or
+a raised log, and passes under a raised log only when crouched (tests/test_avatar.py).
+"""
+
+# Control and physics clocks: 30 agent steps per second, 4 physics substeps each.
+CONTROL_TIMESTEP = 1.0 / 30.0
+PHYSICS_TIMESTEP = 1.0 / 120.0
+
+# Avatar: a frictionless sphere; crouching shrinks it.
+AVATAR_RADIUS = 0.5
+CROUCH_RADIUS = 0.25
+AVATAR_MASS = 60.0
+MAX_SPEED = 5.0            # m/s, ground speed at full forward (or strafe) action
+SPEED_TIME_CONSTANT = 0.3  # s, velocity decays as exp(-t / tau) once the input stops
+MAX_DRIVE_ACCEL = 12.0     # m/s^2, cap on the drive force per unit mass
+MAX_TURN_RATE = 3.141592653589793   # rad/s at full turn action
+MAX_LOOK_RATE = 1.5707963267948966  # rad/s at full look action
+MAX_PITCH = 1.0471975511965976      # rad, look up/down limit (60 degrees)
+JUMP_SPEED = 5.5           # m/s upward on a jump: the sphere's centre rises ~1.5 m
+ACTION_THRESHOLD = 0.5     # |action[4]| above this jumps (+) or crouches (-)
+
+# Obstacles.
+PILLAR_HEIGHT = 6.0        # above the terrain: far beyond a jump
+PILLAR_BURY = 1.0          # below the terrain, so bumps never open a gap
+PILLAR_DIAMETER_RANGE = (0.75, 2.25)
+LOG_LENGTH = 16.0
+LOG_RADIUS = 0.5           # a lying log's top is 1 m up: as high as a standing avatar
+RAISED_LOG_CLEARANCE = 0.7  # gap under a raised log: crouched (0.5 m) fits, standing (1 m) does not
+RAISED_LOG_FRACTION = 0.2  # "a minority" of the logs are raised
+VERTICAL_MAX_SLOPE_DEG = 10.0
+HORIZONTAL_MAX_SLOPE_DEG = 30.0
+
+# Goals: 8 colours, drawn without replacement (RGB in [0, 1]).
+GOAL_PALETTE = (
+    (0.90, 0.10, 0.10),  # red
+    (0.10, 0.75, 0.10),  # green
+    (0.15, 0.30, 0.95),  # blue
+    (0.95, 0.85, 0.10),  # yellow
+    (0.85, 0.15, 0.85),  # magenta
+    (0.10, 0.85, 0.85),  # cyan
+    (0.98, 0.55, 0.05),  # orange
+    (0.95, 0.95, 0.95),  # white
+)
+GOAL_PALETTE_NAMES = ("red", "green", "blue", "yellow", "magenta", "cyan", "orange", "white")
+
+# Sensors.
+LIDAR_ROWS = 14            # altitude, -90 .. +90 degrees
+LIDAR_COLS = 14            # azimuth, counter-clockwise from forward over 360 degrees
+LIDAR_CHANNELS = 9
+VIEW_DISTANCE = 128.0
+
+# Terrain heightfield resolution (metres between samples).
+TERRAIN_CELL = 0.5
+BARRIER_HEIGHT = 8.0
+BARRIER_THICKNESS = 0.5

@@ -1,0 +1,240 @@
+"""The paper's 14x14 LIDAR and AVATAR sensors.
+
+LIDAR: 196 rays from the avatar's centre, uniform in altitude (-90..+90 degrees, axis 0)
+and azimuth (counter-clockwise from forward over 360 degrees, axis 1). Per ray, 9
+channels: a one-hot of the first thing hit (vertical obstacle, horizontal obstacle,
+goal, avatar, terrain), the distance / 128 m (1 when nothing is hit), the goal's RGB.
+
+Cost: one `mj_multiRay` against obstacles, goals and avatars (and a flat terrain's
+plane). A heightfield is left out of that call, because MuJoCo tests every cell for a
+ray that starts inside its bounding box (milliseconds per batch); a compiled grid walk
+over the same triangles replaces it and agrees with `mujoco.mj_ray` (tests/test_lidar.py).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numba
+import numpy as np
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.arenas.goalcycle_arena import CLASS_NONE, CLASS_TERRAIN, GROUP_SENSED, GROUP_TERRAIN
+
+NUM_RAYS = dims.LIDAR_ROWS * dims.LIDAR_COLS
+ALTITUDES = np.radians(np.linspace(-90.0, 90.0, dims.LIDAR_ROWS))
+AZIMUTHS = np.radians(np.arange(dims.LIDAR_COLS) * 360.0 / dims.LIDAR_COLS)
+
+
+def local_ray_directions() -> np.ndarray:
+    """(196, 3) unit vectors in the avatar's frame (x forward, y left, z up), row-major."""
+    alt, az = np.meshgrid(ALTITUDES, AZIMUTHS, indexing="ij")
+    dirs = np.stack([np.cos(alt) * np.cos(az), np.cos(alt) * np.sin(az), np.sin(alt)], axis=-1)
+    dirs = dirs.reshape(-1, 3)
+    dirs[np.abs(dirs) < 1e-12] = 0.0  # exact zeros straight up and down
+    return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _ray_terrain(ox, oy, oz, dx, dy, dz, heights, x0, y0, cell, cell_max, hmin, hmax, tmax):
+    """Distance to the first hit of one ray with a triangulated heightfield, or -1."""
+    rows, cols = heights.shape
+    size_x = cell * (cols - 1)
+    size_y = cell * (rows - 1)
+    t0, t1 = 0.0, tmax
+    # Clip to the grid's footprint (slabs in x and y) and to its height range.
+    for o, d, lo, hi in ((ox, dx, x0, x0 + size_x), (oy, dy, y0, y0 + size_y)):
+        if d == 0.0:
+            if o < lo or o > hi:
+                return -1.0
+        else:
+            ta = (lo - o) / d
+            tb = (hi - o) / d
+            if ta > tb:
+                ta, tb = tb, ta
+            t0 = max(t0, ta)
+            t1 = min(t1, tb)
+    if dz < 0.0:
+        t1 = min(t1, (hmin - oz) / dz)
+        if oz > hmax:
+            t0 = max(t0, (hmax - oz) / dz)
+    elif dz > 0.0:
+        if oz >= hmax:
+            return -1.0
+        t1 = min(t1, (hmax - oz) / dz)
+    elif oz > hmax or oz < hmin:
+        return -1.0
+    if t0 > t1:
+        return -1.0
+
+    tmid = t0 + 1e-9 * (1.0 + t1)
+    col = min(max(int(np.floor((ox + tmid * dx - x0) / cell)), 0), cols - 2)
+    row = min(max(int(np.floor((oy + tmid * dy - y0) / cell)), 0), rows - 2)
+    step_c = 1 if dx > 0 else -1
+    step_r = 1 if dy > 0 else -1
+    t = t0
+    while t <= t1:
+        # Where this cell's x and y walls are crossed.
+        if dx != 0.0:
+            tx = (x0 + (col + (1 if dx > 0 else 0)) * cell - ox) / dx
+        else:
+            tx = np.inf
+        if dy != 0.0:
+            ty = (y0 + (row + (1 if dy > 0 else 0)) * cell - oy) / dy
+        else:
+            ty = np.inf
+        t_exit = min(tx, ty, t1)
+        za = oz + t * dz
+        zb = oz + t_exit * dz
+        if min(za, zb) <= cell_max[row, col]:
+            cx = x0 + col * cell
+            cy = y0 + row * cell
+            h00 = heights[row, col]
+            h10 = heights[row, col + 1]
+            h01 = heights[row + 1, col]
+            h11 = heights[row + 1, col + 1]
+            # Split the segment where it crosses the cell's diagonal u = v.
+            ua = (ox + t * dx - cx) / cell
+            va = (oy + t * dy - cy) / cell
+            ub = (ox + t_exit * dx - cx) / cell
+            vb = (oy + t_exit * dy - cy) / cell
+            ga = ua - va
+            gb = ub - vb
+            ts = np.empty(3)
+            ts[0] = t
+            n = 1
+            if (ga > 0.0 and gb < 0.0) or (ga < 0.0 and gb > 0.0):
+                ts[n] = t + ga / (ga - gb) * (t_exit - t)
+                n += 1
+            ts[n] = t_exit
+            n += 1
+            for k in range(n - 1):
+                sa = ts[k]
+                sb = ts[k + 1]
+                sm = 0.5 * (sa + sb)
+                um = (ox + sm * dx - cx) / cell
+                vm = (oy + sm * dy - cy) / cell
+                lower = um >= vm
+                fa = 0.0
+                fb = 0.0
+                for j in range(2):
+                    s = sa if j == 0 else sb
+                    u = (ox + s * dx - cx) / cell
+                    v = (oy + s * dy - cy) / cell
+                    if lower:
+                        h = h00 + u * (h10 - h00) + v * (h11 - h10)
+                    else:
+                        h = h00 + v * (h01 - h00) + u * (h11 - h01)
+                    if j == 0:
+                        fa = oz + s * dz - h
+                    else:
+                        fb = oz + s * dz - h
+                if fa >= 0.0 and fb <= 0.0 and fa != fb:
+                    return sa + fa / (fa - fb) * (sb - sa)
+                if fa < 0.0:
+                    return sa  # started below the surface
+        if t_exit >= t1:
+            break
+        if tx <= ty:
+            col += step_c
+        else:
+            row += step_r
+        if col < 0 or col > cols - 2 or row < 0 or row > rows - 2:
+            break
+        t = t_exit
+    return -1.0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def terrain_distances(origin, dirs, heights, x0, y0, cell, cell_max, hmin, hmax, tmax, out):
+    """Fills `out` with each ray's terrain distance (-1 where it misses)."""
+    for i in range(dirs.shape[0]):
+        out[i] = _ray_terrain(origin[0], origin[1], origin[2], dirs[i, 0], dirs[i, 1], dirs[i, 2],
+                              heights, x0, y0, cell, cell_max, hmin, hmax, tmax)
+
+
+@numba.njit(cache=True)
+def _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out):
+    for i in range(geomid.shape[0]):
+        for c in range(out.shape[1]):
+            out[i, c] = 0.0
+        g = geomid[i]
+        d = dist[i]
+        cls = -1
+        if g >= 0:
+            cls = geom_class[g]
+        td = terrain_dist[i]
+        if td >= 0.0 and (cls < 0 or td < d):
+            cls = 4
+            d = td
+        if cls < 0:
+            out[i, 5] = 1.0
+            continue
+        out[i, cls] = 1.0
+        out[i, 5] = min(d, view) / view
+        if cls == 2:
+            out[i, 6] = geom_rgb[g, 0]
+            out[i, 7] = geom_rgb[g, 1]
+            out[i, 8] = geom_rgb[g, 2]
+
+
+class Lidar:
+    """Casts the LIDAR for one avatar. Geom tables are built once per environment."""
+
+    def __init__(self, model, geom_class: np.ndarray, terrain_geom_id: int, hfield_id: int | None):
+        self._local_dirs = local_ray_directions()
+        self._world_dirs = np.empty_like(self._local_dirs)
+        self._geom_class = np.asarray(geom_class, dtype=np.int8)
+        self.geom_rgb = np.zeros((model.ngeom, 3))
+        self._geomid = np.empty(NUM_RAYS, dtype=np.int32)
+        self._dist = np.empty(NUM_RAYS)
+        self._terrain_dist = np.full(NUM_RAYS, -1.0)
+        self._hfield_id = hfield_id
+        self._terrain_geom_id = terrain_geom_id
+        self._groups = np.zeros(6, dtype=np.uint8)
+        self._groups[GROUP_SENSED] = 1
+        self._groups[GROUP_TERRAIN] = 1 if hfield_id is None else 0
+        self._heights = None
+
+    def refresh_terrain(self, model) -> None:
+        """Reads the heightfield as MuJoCo stores it (float32 samples) after a new episode."""
+        if self._hfield_id is None:
+            return
+        h = self._hfield_id
+        rows, cols = model.hfield_nrow[h], model.hfield_ncol[h]
+        start = model.hfield_adr[h]
+        samples = model.hfield_data[start:start + rows * cols].astype(np.float64).reshape(rows, cols)
+        size = model.hfield_size[h]
+        pos = model.geom_pos[self._terrain_geom_id]
+        self._heights = np.ascontiguousarray(samples * size[2] + pos[2])
+        quads = np.stack([self._heights[:-1, :-1], self._heights[1:, :-1],
+                          self._heights[:-1, 1:], self._heights[1:, 1:]])
+        self._cell_max = np.ascontiguousarray(quads.max(axis=0))
+        self._x0 = pos[0] - size[0]
+        self._y0 = pos[1] - size[1]
+        self._cell = 2 * size[0] / (cols - 1)
+        self._hmin = float(self._heights.min())
+        self._hmax = float(self._heights.max())
+
+    def cast(self, model, data, origin: np.ndarray, yaw: float, exclude_body: int,
+             out: np.ndarray) -> None:
+        """Writes the (196, 9) reading into `out` (float32)."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = self._local_dirs
+        world = self._world_dirs
+        world[:, 0] = c * local[:, 0] - s * local[:, 1]
+        world[:, 1] = s * local[:, 0] + c * local[:, 1]
+        world[:, 2] = local[:, 2]
+        mujoco.mj_multiRay(model, data, origin, world.ravel(), self._groups, 1, exclude_body,
+                           self._geomid, self._dist, None, NUM_RAYS, dims.VIEW_DISTANCE)
+        if self._heights is not None:
+            terrain_distances(origin, world, self._heights, self._x0, self._y0, self._cell,
+                              self._cell_max, self._hmin, self._hmax, dims.VIEW_DISTANCE,
+                              self._terrain_dist)
+        _assemble(self._geomid, self._dist, self._terrain_dist, self._geom_class, self.geom_rgb,
+                  dims.VIEW_DISTANCE, out)
+
+
+def egocentric(offset: np.ndarray, yaw: float) -> np.ndarray:
+    """World-frame offset -> the avatar's frame (x forward, y left, z up)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([c * offset[0] + s * offset[1], -s * offset[0] + c * offset[1], offset[2]])

@@ -1,0 +1,125 @@
+"""`TaskParams`: every world, game, episode and co-player parameter of a task.
+
+Names follow the paper's tables ("Task space in detail", the ADR parameter table).
+Tasks, the ADR curriculum and the evaluation all build worlds from this one record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+COPLAYERS = ("bot", "none")
+DROPOUT_SCHEMES = ("no", "full", "half", "probabilistic")
+
+# Closed ranges of the numeric fields: (low, high). The paper's appendix bounds.
+_RANGES: dict[str, tuple[float, float]] = {
+    "world_size": (16.0, 37.0),
+    "horizontal_obstacle_density": (0.0, 0.007),
+    "vertical_obstacle_density": (0.0, 0.05),
+    "terrain_amplitude": (0.0, 5.0),
+    "terrain_frequency": (0.0, 0.12),
+    "num_goals": (2, 8),
+    "bot_speed": (0.0, 14.0),
+    "bot_noise": (0.0, 1.0),
+    "dropout_probability": (0.0, 1.0),
+    "episode_length": (1, 1_000_000),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskParams:
+    """One GoalCycle3D task: world, game, episode and co-players.
+
+    Attributes:
+      world_size: side w of the square playable terrain, metres, in [16, 37].
+      horizontal_obstacle_density: expected logs per square metre, in [0, 0.007].
+      vertical_obstacle_density: expected pillars per square metre, in [0, 0.05].
+      terrain_amplitude: height range of the bumpy terrain, metres, in [0, 5].
+      terrain_frequency: frequency of the lowest noise octave, per metre, in [0, 0.12].
+        Either of amplitude or frequency at 0 gives a flat world (a plane).
+      num_goals: number of goal spheres n, in [2, 8] (the registered tasks use 4-6).
+      uniform_topology: rejection-sample layouts so that every crossing count possible
+        for n goals is equally likely (the paper's training default).
+      episode_length: control steps per episode (the paper: 1800).
+      coplayer: "bot" (the expert bot) or "none".
+      num_coplayers: how many co-player avatars (ignored when coplayer is "none").
+      bot_speed: the expert bot's speed on the paper's scale; 14 is the avatar's full
+        speed, and a value s drives at s/14 of it (the paper's ADR range is 7 to 14).
+      bot_noise: probability per step that the bot takes a random action.
+      dropout: "no", "full", "half" or "probabilistic" expert dropout.
+      dropout_probability: per-step flip probability of the "probabilistic" scheme.
+    """
+
+    world_size: float = 32.0
+    horizontal_obstacle_density: float = 0.0
+    vertical_obstacle_density: float = 0.0
+    terrain_amplitude: float = 0.0
+    terrain_frequency: float = 0.0
+    num_goals: int = 5
+    uniform_topology: bool = True
+    episode_length: int = 1800
+    coplayer: str = "bot"
+    num_coplayers: int = 1
+    bot_speed: float = 11.0
+    bot_noise: float = 0.0
+    dropout: str = "no"
+    dropout_probability: float = 20.0 / 1800.0
+
+    def __post_init__(self) -> None:
+        for name, (low, high) in _RANGES.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(
+                    f"TaskParams.{name}={value!r} must be a number in [{low}, {high}]")
+            if not math.isfinite(value) or not low <= value <= high:
+                raise ValueError(
+                    f"TaskParams.{name}={value!r} is outside the valid range [{low}, {high}]")
+        for name in ("num_goals", "episode_length", "num_coplayers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value:
+                raise ValueError(f"TaskParams.{name}={value!r} must be an integer")
+            object.__setattr__(self, name, int(value))
+        if not 1 <= self.num_coplayers <= 4:
+            raise ValueError(
+                f"TaskParams.num_coplayers={self.num_coplayers!r} is outside the valid range [1, 4]")
+        if self.coplayer not in COPLAYERS:
+            raise ValueError(
+                f"TaskParams.coplayer={self.coplayer!r} is not one of {COPLAYERS}")
+        if self.dropout not in DROPOUT_SCHEMES:
+            raise ValueError(
+                f"TaskParams.dropout={self.dropout!r} is not one of {DROPOUT_SCHEMES}")
+        if not isinstance(self.uniform_topology, bool):
+            raise ValueError(
+                f"TaskParams.uniform_topology={self.uniform_topology!r} must be True or False")
+
+    @property
+    def flat(self) -> bool:
+        """A world without bumps is built on a plane, which is cheaper than a heightfield."""
+        return self.terrain_amplitude == 0.0 or self.terrain_frequency == 0.0
+
+    @property
+    def goal_radius(self) -> float:
+        """The paper fixes the goal diameter at w/8 + 2 metres."""
+        return (self.world_size / 8.0 + 2.0) / 2.0
+
+    @property
+    def has_coplayers(self) -> bool:
+        return self.coplayer != "none"
+
+    def replace(self, **changes: Any) -> "TaskParams":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_kwargs(cls, base: "TaskParams", kwargs: Mapping[str, Any]) -> "TaskParams":
+        """Overrides `base` with `kwargs`, naming any key that is not a field."""
+        unknown = sorted(set(kwargs) - set(cls.field_names()))
+        if unknown:
+            raise ValueError(
+                f"unknown task_kwargs {unknown}; valid keys are 'random' and {list(cls.field_names())}")
+        return dataclasses.replace(base, **kwargs)

@@ -1,0 +1,44 @@
+"""`Snapshot`: a frozen, read-only record of a task's state for tools, bots and plots."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+def read_only(array) -> np.ndarray:
+    """A read-only copy (never a view of live simulation memory)."""
+    copy = np.array(array, dtype=float, copy=True)
+    copy.setflags(write=False)
+    return copy
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayerSnapshot:
+    """One player. yaw: radians in the world frame, 0 = +x, counter-clockwise positive."""
+
+    position: np.ndarray
+    yaw: float
+    score: float
+    visible: bool
+    last_goal: int | None
+    crouched: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Snapshot:
+    """The task's state after a step; players[0] is the focal player.
+
+    goal_positions (n, 3) and goal_colors (n, 3, RGB in [0, 1]) are read-only arrays;
+    orders = (sigma, sigma^-1) as tuples of goal indices; crossings of sigma's path.
+    """
+
+    goal_positions: np.ndarray
+    goal_colors: np.ndarray
+    goal_radius: float
+    orders: tuple[tuple[int, ...], tuple[int, ...]]
+    crossings: int
+    world_size: float
+    step: int
+    players: tuple[PlayerSnapshot, ...]

@@ -1,0 +1,264 @@
+"""The GoalCycle3D composer task: world, players, game rules and observations."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import mujoco
+import numpy as np
+from dm_control import composer
+from dm_control.composer.observation import observable
+from dm_env import specs
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.arenas.goalcycle_arena import CLASS_AVATAR, CLASS_NONE, GoalCycleArena
+from goalcycle_suite.arenas.layout import WorldLayout, sample_layout
+from goalcycle_suite.avatar import (
+    COPLAYER_RGBA, FOCAL_RGBA, Avatar, AvatarHandles, AvatarState, apply_action, set_radius,
+    set_visible)
+from goalcycle_suite.coplayers import CoPlayer, StraightLineExpert
+from goalcycle_suite.lidar import Lidar, egocentric
+from goalcycle_suite.params import TaskParams
+from goalcycle_suite.snapshot import PlayerSnapshot, Snapshot, read_only
+from goalcycle_suite.tasks import dropout, game
+
+ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
+
+
+def validate_action(action) -> np.ndarray:
+    """A (5,) float array; non-finite entries raise ValueError, out-of-range ones are clipped."""
+    array = np.asarray(action, dtype=np.float64)
+    if array.shape != (5,):
+        raise ValueError(f"action has shape {array.shape}; expected (5,) in [-1, 1]")
+    finite = np.isfinite(array)
+    if not finite.all():
+        bad = [f"action[{i}] ({ACTION_NAMES[i]})={array[i]}" for i in np.flatnonzero(~finite)]
+        raise ValueError(f"non-finite action entries: {', '.join(bad)}; expected values in [-1, 1]")
+    return np.clip(array, -1.0, 1.0)
+
+
+def default_coplayers(params: TaskParams) -> list[CoPlayer]:
+    if not params.has_coplayers:
+        return []
+    return [StraightLineExpert(speed=params.bot_speed) for _ in range(params.num_coplayers)]
+
+
+class GoalCycleTask(composer.Task):
+    """One focal player (index 0) and optional co-players in a GoalCycle3D world.
+
+    Rewards: the focal player's game reward this step. Each player is scored by the same
+    rules independently; `snapshot` exposes every player's score.
+    """
+
+    def __init__(self, params: TaskParams, coplayers: Sequence[CoPlayer] | None = None):
+        self._params = params
+        self._coplayers = list(default_coplayers(params) if coplayers is None else coplayers)
+        self._arena = GoalCycleArena(params)
+        self._avatars = [Avatar(name="focal", rgba=FOCAL_RGBA)]
+        self._avatars += [Avatar(name=f"coplayer_{i}", rgba=COPLAYER_RGBA)
+                          for i in range(len(self._coplayers))]
+        for avatar in self._avatars:
+            self._arena.attach(avatar)
+        self.set_timesteps(control_timestep=dims.CONTROL_TIMESTEP,
+                           physics_timestep=dims.PHYSICS_TIMESTEP)
+        self._layout: WorldLayout | None = None
+        self._lidar_buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
+                                      dtype=np.float32)
+        self._task_observables = {
+            # LIDAR is the agent's input.
+            "lidar": observable.Generic(self._observe_lidar),
+            # The AVATAR sensor: privileged loss targets, never network inputs.
+            "avatar": observable.Generic(self._observe_avatar),
+            "avatar_visible": observable.Generic(self._observe_avatar_visible),
+            "prev_reward": observable.Generic(self._observe_prev_reward),
+        }
+        for obs in self._task_observables.values():
+            obs.enabled = True
+        self._handles: list[AvatarHandles] | None = None
+        self._step_count = 0
+        self._focal_reward = 0.0
+
+    # ---- composer.Task interface ------------------------------------------------------
+
+    @property
+    def root_entity(self):
+        return self._arena
+
+    @property
+    def params(self) -> TaskParams:
+        return self._params
+
+    @property
+    def task_observables(self):
+        return self._task_observables
+
+    @property
+    def num_players(self) -> int:
+        return len(self._avatars)
+
+    @property
+    def layout(self) -> WorldLayout | None:
+        return self._layout
+
+    def action_spec(self, physics):
+        return specs.BoundedArray(shape=(5,), dtype=np.float64, minimum=-1.0, maximum=1.0,
+                                  name="\t".join(ACTION_NAMES))
+
+    def get_reward_spec(self):
+        return specs.Array(shape=(), dtype=np.float64, name="reward")
+
+    def get_discount_spec(self):
+        return specs.BoundedArray(shape=(), dtype=np.float64, minimum=0.0, maximum=1.0,
+                                  name="discount")
+
+    def after_compile(self, physics, random_state):
+        model = physics.model
+        self._handles = [AvatarHandles(physics, a) for a in self._avatars]
+        geom_class = np.full(model.ngeom, CLASS_NONE, dtype=np.int8)
+        for gid, cls in self._arena.geom_classes(physics).items():
+            geom_class[gid] = cls
+        for h in self._handles:
+            geom_class[h.geom_id] = CLASS_AVATAR
+        terrain_id = physics.bind(self._arena.terrain).element_id
+        hfield_id = None if self._params.flat else int(model.geom_dataid[terrain_id])
+        self._lidar = Lidar(model, geom_class, terrain_id, hfield_id)
+        self._goal_geom_ids = self._arena.goal_geom_ids(physics)
+        # Per-player qpos addresses of (x, y, z) and yaw, for vectorised reads.
+        self._xyz_adr = np.stack([h.qpos[:3] for h in self._handles])
+        self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
+        self._states = [AvatarState() for _ in self._avatars]
+
+    def initialize_episode(self, physics, random_state):
+        seed = random_state.randint(0, 2**31 - 1, size=4)
+        rng = np.random.default_rng(seed)
+        self._layout = layout = sample_layout(self._params, rng, self.num_players)
+        model, data = physics.model.ptr, physics.data.ptr
+        self._arena.apply_layout(physics, layout)
+        self._lidar.refresh_terrain(model)
+        self._lidar.geom_rgb[self._goal_geom_ids] = layout.goal_colors
+        self._states = [AvatarState() for _ in self._avatars]
+        for h, state, pos, yaw in zip(self._handles, self._states, layout.spawn_positions,
+                                      layout.spawn_yaws):
+            set_radius(model, h, dims.AVATAR_RADIUS)
+            data.qpos[h.qpos[:3]] = pos
+            data.qpos[h.qpos[3]] = yaw
+            data.qvel[h.qvel] = 0.0
+            data.ctrl[h.ctrl] = 0.0
+        self._game_states = [game.PlayerGameState() for _ in self._avatars]
+        self._scores = np.zeros(self.num_players)
+        self._inside = np.full(self.num_players, -1)
+        self._step_count = 0
+        self._focal_reward = 0.0
+        self._goal_xyz = layout.goal_positions
+        self._goal_r2 = layout.goal_radius ** 2
+        self._goal_positions_ro = read_only(layout.goal_positions)
+        self._goal_colors_ro = read_only(layout.goal_colors)
+        self._dropout = dropout.make_schedule(self._params, rng)
+        coplayer_visible = self._dropout.initial_visible()
+        self._set_coplayers_visible(model, coplayer_visible)
+        snapshot = self.snapshot(physics)
+        for i, controller in enumerate(self._coplayers, start=1):
+            controller.initialize_episode(snapshot, i, random_state)
+
+    def before_step(self, physics, action, random_state):
+        action = validate_action(action)
+        model, data = physics.model.ptr, physics.data.ptr
+        actions = [action]
+        if self._coplayers:
+            snapshot = self.snapshot(physics)
+            actions += [validate_action(c.act(snapshot, i))
+                        for i, c in enumerate(self._coplayers, start=1)]
+        for h, state, a in zip(self._handles, self._states, actions):
+            apply_action(model, data, h, state, a)
+
+    def after_step(self, physics, random_state):
+        model, data = physics.model.ptr, physics.data.ptr
+        self._step_count += 1
+        # Geom poses for the sensors: mj_step leaves them one substep behind qpos.
+        mujoco.mj_kinematics(model, data)
+        self._focal_reward = self._score_goal_entries(data.qpos[self._xyz_adr])
+        if self._coplayers:
+            visible = self._dropout.next_visible(self._step_count)
+            if visible != self._states[1].visible:
+                self._set_coplayers_visible(model, visible)
+
+    def get_reward(self, physics):
+        return self._focal_reward
+
+    def get_discount(self, physics):
+        return 1.0
+
+    def should_terminate_episode(self, physics):
+        return self._step_count >= self._params.episode_length
+
+    # ---- game -------------------------------------------------------------------------
+
+    def _score_goal_entries(self, positions: np.ndarray) -> float:
+        """Rewards every player whose centre crossed into a goal this step."""
+        offsets = positions[:, None, :] - self._goal_xyz[None, :, :]
+        inside = np.einsum("pgk,pgk->pg", offsets, offsets) < self._goal_r2
+        current = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        focal_reward = 0.0
+        for p in np.flatnonzero((current >= 0) & (current != self._inside)):
+            reward, self._game_states[p] = game.enter_goal(
+                self._game_states[p], int(current[p]), self._layout.orders)
+            self._scores[p] += reward
+            if p == 0:
+                focal_reward = reward
+        self._inside = current
+        return focal_reward
+
+    def _set_coplayers_visible(self, model, visible: bool) -> None:
+        for h, state in zip(self._handles[1:], self._states[1:]):
+            state.visible = visible
+            set_visible(model, h, visible)
+
+    # ---- observations -----------------------------------------------------------------
+
+    def _observe_lidar(self, physics):
+        h = self._handles[0]
+        data = physics.data.ptr
+        origin = data.qpos[h.qpos[:3]]
+        self._lidar.cast(physics.model.ptr, data, origin, data.qpos[h.qpos[3]], h.body_id,
+                         self._lidar_buffer)
+        return self._lidar_buffer.reshape(dims.LIDAR_ROWS, dims.LIDAR_COLS,
+                                          dims.LIDAR_CHANNELS).copy()
+
+    def _nearest_visible_coplayer(self, physics):
+        if len(self._handles) == 1 or not self._states[1].visible:
+            return None
+        qpos = physics.data.qpos
+        positions = qpos[self._xyz_adr]
+        offsets = positions[1:] - positions[0]
+        nearest = int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))
+        return offsets[nearest]
+
+    def _observe_avatar(self, physics):
+        offset = self._nearest_visible_coplayer(physics)
+        if offset is None:
+            return np.zeros(3, dtype=np.float32)
+        yaw = physics.data.qpos[self._yaw_adr[0]]
+        return egocentric(offset, yaw).astype(np.float32)
+
+    def _observe_avatar_visible(self, physics):
+        return np.float32(self._nearest_visible_coplayer(physics) is not None)
+
+    def _observe_prev_reward(self, physics):
+        # The reward of the step that led here (0 at the first step), as the paper feeds it.
+        return np.float32(self._focal_reward)
+
+    # ---- tools ------------------------------------------------------------------------
+
+    def snapshot(self, physics) -> Snapshot:
+        """A frozen record of the current state; see `goalcycle_suite.snapshot.Snapshot`."""
+        qpos = physics.data.qpos
+        players = tuple(
+            PlayerSnapshot(position=read_only(qpos[h.qpos[:3]]), yaw=float(qpos[h.qpos[3]]),
+                           score=float(self._scores[i]), visible=bool(state.visible),
+                           last_goal=self._game_states[i].last_goal, crouched=state.crouched)
+            for i, (h, state) in enumerate(zip(self._handles, self._states)))
+        layout = self._layout
+        return Snapshot(goal_positions=self._goal_positions_ro, goal_colors=self._goal_colors_ro,
+                        goal_radius=layout.goal_radius, orders=layout.orders,
+                        crossings=layout.crossings, world_size=self._params.world_size,
+                        step=self._step_count, players=players)
