@@ -28,22 +28,61 @@ class CoPlayer(abc.ABC):
 
 def steer_towards(position: np.ndarray, yaw: float, target: np.ndarray,
                   speed_fraction: float) -> np.ndarray:
-    """Action that turns towards `target` and drives there at `speed_fraction` of full speed.
+    """Action that moves straight towards `target` at `speed_fraction` of full speed.
 
-    Forward drive eases off while the target is far off the heading, so the path bends
-    instead of sliding sideways; the turn command is proportional to the heading error.
+    The move is split into forward and strafe parts in the avatar's frame, so the path
+    is straight whichever way the avatar faces; the turn command turns it to face the
+    way it goes, in proportion to the heading error.
     """
     delta = target[:2] - position[:2]
+    distance = float(np.hypot(*delta))
+    action = np.zeros(5)
+    if distance < 1e-6:
+        return action
     heading_error = np.arctan2(delta[1], delta[0]) - yaw
     heading_error = (heading_error + np.pi) % (2 * np.pi) - np.pi
-    action = np.zeros(5)
+    action[0] = speed_fraction * np.cos(heading_error)
+    action[1] = speed_fraction * np.sin(heading_error)
     action[2] = np.clip(3.0 * heading_error, -1.0, 1.0)
-    action[0] = speed_fraction * max(0.0, np.cos(heading_error))
     return action
 
 
+def detour_around_goals(position: np.ndarray, target: int, goal_positions: np.ndarray,
+                        goal_radius: float, margin: float = 1.0) -> np.ndarray:
+    """Where to head for `target` without entering another goal on the way.
+
+    When the straight path crosses another goal's sphere (within `margin`), returns a
+    waypoint beside the first such goal on the side the path already leans to; once
+    the path clears it, the target's own centre.
+    """
+    start = position[:2]
+    end = goal_positions[target, :2]
+    segment = end - start
+    length2 = float(segment @ segment)
+    if length2 < 1e-9:
+        return goal_positions[target]
+    best_t, waypoint = np.inf, None
+    for j, centre in enumerate(goal_positions[:, :2]):
+        if j == target:
+            continue
+        t = float(np.clip((centre - start) @ segment / length2, 0.0, 1.0))
+        closest = start + t * segment
+        away = closest - centre
+        distance = float(np.hypot(*away))
+        if distance >= goal_radius + margin or t <= 0.0 or t >= 1.0 or t >= best_t:
+            continue
+        if distance < 1e-6:  # dead centre: pass on the left
+            away = np.array([-segment[1], segment[0]])
+            distance = float(np.hypot(*away))
+        best_t = t
+        waypoint = centre + away / distance * (goal_radius + margin + 0.5)
+    if waypoint is None:
+        return goal_positions[target]
+    return np.array([waypoint[0], waypoint[1], goal_positions[target, 2]])
+
+
 class StraightLineExpert(CoPlayer):
-    """Drives straight at the next goal of a rewarding order; no obstacle avoidance.
+    """Drives straight at the next goal of a rewarding order, around other goals only.
 
     It stands in for the expert bot in flat, empty worlds and calibrates the avatar's
     speed: at bot speed 11 it enters about 20 goals per 1800-step episode in a 32 m
@@ -70,5 +109,35 @@ class StraightLineExpert(CoPlayer):
 
     def act(self, snapshot, player):
         me = snapshot.players[player]
-        target = snapshot.goal_positions[self.next_goal(snapshot, player)]
+        target = detour_around_goals(me.position, self.next_goal(snapshot, player),
+                                     snapshot.goal_positions, snapshot.goal_radius)
         return steer_towards(me.position, me.yaw, target, self._speed_fraction)
+
+
+class PrivilegedActor:
+    """Drives the focal avatar with a co-player controller, as an Acme-style actor.
+
+    It reads the task's snapshot (privileged state), so it is a baseline, not an agent:
+    `make_actor(env)` functions such as `lambda env: PrivilegedActor(env, Bot())` plug it
+    into anything that runs actors.
+    """
+
+    def __init__(self, env, controller: CoPlayer, seed: int = 0):
+        self._env = env
+        self._controller = controller
+        self._random_state = np.random.RandomState(seed)
+
+    def _snapshot(self) -> Snapshot:
+        return self._env.task.snapshot(self._env.physics)
+
+    def observe_first(self, timestep) -> None:
+        self._controller.initialize_episode(self._snapshot(), 0, self._random_state)
+
+    def select_action(self, observation) -> np.ndarray:
+        return np.asarray(self._controller.act(self._snapshot(), 0), dtype=np.float64)
+
+    def observe(self, action, next_timestep) -> None:
+        pass
+
+    def update(self, wait: bool = False) -> None:
+        pass

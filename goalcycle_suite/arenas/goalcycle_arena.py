@@ -141,7 +141,7 @@ class GoalCycleArena(composer.Arena):
             normalised = (np.asarray(layout.terrain.heights) + a) / (2 * a)
             start = model.hfield_adr[hid]
             model.hfield_data[start:start + normalised.size] = normalised.ravel()
-            if physics.contexts:  # a renderer exists: it holds its own copy of the samples
+            if physics._contexts:  # a renderer exists: it holds its own copy of the samples
                 with physics.contexts.gl.make_current() as ctx:
                     ctx.call(mjlib.mjr_uploadHField, model.ptr, physics.contexts.mujoco.ptr, hid)
 

@@ -111,8 +111,6 @@ def _sample_logs(params: TaskParams, terrain: Terrain, rng: np.random.Generator)
         x, y = rng.uniform(-w / 2, w / 2, size=2)
         yaw = rng.uniform(0.0, np.pi)
         raised = rng.random() < dims.RAISED_LOG_FRACTION
-        if terrain.slope_deg_at(x, y) >= dims.HORIZONTAL_MAX_SLOPE_DEG:
-            continue
         direction = np.array([np.cos(yaw), np.sin(yaw)])
         half = dims.LOG_LENGTH / 2.0
         clipped = _clip_segment_to_square(np.array([x, y]) - half * direction,
@@ -122,7 +120,7 @@ def _sample_logs(params: TaskParams, terrain: Terrain, rng: np.random.Generator)
         a, b = clipped
         centre = (a + b) / 2.0
         half_length = float(np.linalg.norm(b - a)) / 2.0
-        if half_length < 1.0:
+        if half_length < 1.0 or terrain.slope_deg_at(*centre) >= dims.HORIZONTAL_MAX_SLOPE_DEG:
             continue
         # The log rests on the highest ground under its axis.
         ts = np.linspace(0.0, 1.0, max(2, int(2 * half_length / terrain.cell) + 2))

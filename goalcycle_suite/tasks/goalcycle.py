@@ -62,6 +62,7 @@ class GoalCycleTask(composer.Task):
         self.set_timesteps(control_timestep=dims.CONTROL_TIMESTEP,
                            physics_timestep=dims.PHYSICS_TIMESTEP)
         self._layout: WorldLayout | None = None
+        self._fixed_layout: WorldLayout | None = None
         self._lidar_buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
                                       dtype=np.float32)
         self._task_observables = {
@@ -128,10 +129,22 @@ class GoalCycleTask(composer.Task):
         self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
         self._states = [AvatarState() for _ in self._avatars]
 
+    def use_layout(self, layout: WorldLayout | None) -> None:
+        """Plays every following episode in `layout` (hand-built scenes, probes); None undoes it."""
+        if layout is not None:
+            if layout.params.world_size != self._params.world_size or \
+                    layout.params.num_goals != self._params.num_goals:
+                raise ValueError("layout's world_size and num_goals must match the task's params")
+            if len(layout.spawn_positions) != self.num_players:
+                raise ValueError(f"layout has {len(layout.spawn_positions)} spawn points; "
+                                 f"the task has {self.num_players} players")
+        self._fixed_layout = layout
+
     def initialize_episode(self, physics, random_state):
         seed = random_state.randint(0, 2**31 - 1, size=4)
         rng = np.random.default_rng(seed)
-        self._layout = layout = sample_layout(self._params, rng, self.num_players)
+        layout = self._fixed_layout or sample_layout(self._params, rng, self.num_players)
+        self._layout = layout
         model, data = physics.model.ptr, physics.data.ptr
         self._arena.apply_layout(physics, layout)
         self._lidar.refresh_terrain(model)
@@ -215,6 +228,10 @@ class GoalCycleTask(composer.Task):
 
     # ---- observations -----------------------------------------------------------------
 
+    def lidar(self, physics) -> np.ndarray:
+        """The focal player's (14, 14, 9) LIDAR reading in the current state."""
+        return self._observe_lidar(physics)
+
     def _observe_lidar(self, physics):
         h = self._handles[0]
         data = physics.data.ptr
@@ -253,7 +270,8 @@ class GoalCycleTask(composer.Task):
         """A frozen record of the current state; see `goalcycle_suite.snapshot.Snapshot`."""
         qpos = physics.data.qpos
         players = tuple(
-            PlayerSnapshot(position=read_only(qpos[h.qpos[:3]]), yaw=float(qpos[h.qpos[3]]),
+            PlayerSnapshot(position=read_only(qpos[h.qpos[:3]]),
+                           yaw=float((qpos[h.qpos[3]] + np.pi) % (2 * np.pi) - np.pi),
                            score=float(self._scores[i]), visible=bool(state.visible),
                            last_goal=self._game_states[i].last_goal, crouched=state.crouched)
             for i, (h, state) in enumerate(zip(self._handles, self._states)))
