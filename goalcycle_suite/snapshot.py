@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +33,7 @@ class Snapshot:
 
     goal_positions (n, 3) and goal_colors (n, 3, RGB in [0, 1]) are read-only arrays;
     orders = (sigma, sigma^-1) as tuples of goal indices; crossings of sigma's path.
+    layout is the episode's whole world (terrain, obstacles): for planners and recorders.
     """
 
     goal_positions: np.ndarray
@@ -42,3 +44,4 @@ class Snapshot:
     world_size: float
     step: int
     players: tuple[PlayerSnapshot, ...]
+    layout: Any = dataclasses.field(default=None, repr=False, compare=False)

@@ -16,7 +16,8 @@ from goalcycle_suite.arenas.layout import WorldLayout, sample_layout
 from goalcycle_suite.avatar import (
     COPLAYER_RGBA, FOCAL_RGBA, Avatar, AvatarHandles, AvatarState, apply_action, set_radius,
     set_visible)
-from goalcycle_suite.coplayers import CoPlayer, StraightLineExpert
+from goalcycle_suite.bots.expert import ExpertBot
+from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.lidar import Lidar, egocentric
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.snapshot import PlayerSnapshot, Snapshot, read_only
@@ -40,7 +41,8 @@ def validate_action(action) -> np.ndarray:
 def default_coplayers(params: TaskParams) -> list[CoPlayer]:
     if not params.has_coplayers:
         return []
-    return [StraightLineExpert(speed=params.bot_speed) for _ in range(params.num_coplayers)]
+    return [ExpertBot(speed=params.bot_speed, noise=params.bot_noise)
+            for _ in range(params.num_coplayers)]
 
 
 class GoalCycleTask(composer.Task):
@@ -279,4 +281,4 @@ class GoalCycleTask(composer.Task):
         return Snapshot(goal_positions=self._goal_positions_ro, goal_colors=self._goal_colors_ro,
                         goal_radius=layout.goal_radius, orders=layout.orders,
                         crossings=layout.crossings, world_size=self._params.world_size,
-                        step=self._step_count, players=players)
+                        step=self._step_count, players=players, layout=layout)

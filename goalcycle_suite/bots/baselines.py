@@ -1,0 +1,120 @@
+"""Reference policies for the focal player, with known places on the CT scale.
+
+    random              uniform random actions                              (CT ~ 0)
+    solo oracle         knows the order, ignores the expert: independent    (CT ~ 0)
+    follower            enters each goal right after the visible expert has
+                        entered it, stops when the expert is gone; no memory (CT ~ 0.75)
+    follow-and-remember follows, remembers the expert's route, replays it    (CT ~ 1)
+
+All but random read the task's privileged snapshot (positions, the expert's last goal,
+the obstacle map), so they are baselines, not agents. Each factory has the signature
+`make_actor(env)` that `metrics.measure_ct` and the evaluation take.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from goalcycle_suite.bots.expert import ExpertBot, Navigator
+from goalcycle_suite.coplayers import CoPlayer, PrivilegedActor
+from goalcycle_suite.snapshot import Snapshot
+
+FULL_SPEED = 1.0  # followers move at the avatar's full speed, to keep up with the expert
+
+
+class RandomActor:
+    """Uniform random actions in [-1, 1]^5."""
+
+    def __init__(self, seed: int = 0):
+        self._rng = np.random.default_rng(seed)
+
+    def observe_first(self, timestep) -> None:
+        pass
+
+    def select_action(self, observation) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, size=5)
+
+    def observe(self, action, next_timestep) -> None:
+        pass
+
+    def update(self, wait: bool = False) -> None:
+        pass
+
+
+class Follower(CoPlayer):
+    """Goes into each goal right after the visible expert (player 1) has entered it.
+
+    It keeps no memory of the order: its targets are the goals the expert has entered
+    since the follower last entered one (the trail it is behind on), and only while the
+    expert is visible; when the expert is gone it drops the trail and stops. With `remember=True` it also records
+    the goals the expert entered while visible and, once the expert is gone, cycles
+    through the last full cycle of them (follow-and-remember).
+    """
+
+    def __init__(self, remember: bool = False, expert: int = 1):
+        self._remember = remember
+        self._expert = expert
+
+    def initialize_episode(self, snapshot: Snapshot, player: int, random_state) -> None:
+        self._navigator = Navigator(snapshot.layout, FULL_SPEED,
+                                    np.random.default_rng(random_state.randint(2**31 - 1)))
+        self._num_goals = len(snapshot.goal_positions)
+        self._expert_last = snapshot.players[self._expert].last_goal
+        self._seen: list[int] = []   # goals the expert entered while visible, in order
+        self._trail: list[int] = []  # goals the expert entered that we have yet to enter
+
+    def _remembered_next(self, my_last: int | None) -> int | None:
+        """The goal after `my_last` in the last full cycle seen, or None without one."""
+        route: list[int] = []
+        for goal in reversed(self._seen):
+            if goal in route:
+                break
+            route.insert(0, goal)
+        if len(route) < self._num_goals:
+            return None
+        if my_last not in route:
+            return route[0]
+        return route[(route.index(my_last) + 1) % len(route)]
+
+    def act(self, snapshot: Snapshot, player: int) -> np.ndarray:
+        me = snapshot.players[player]
+        expert = snapshot.players[self._expert]
+        if expert.visible:
+            if expert.last_goal is not None and expert.last_goal != self._expert_last:
+                self._trail.append(expert.last_goal)
+                self._seen.append(expert.last_goal)
+            self._expert_last = expert.last_goal
+        else:
+            self._trail.clear()  # the expert is gone: a pure follower stops here
+        while self._trail and me.last_goal == self._trail[0]:
+            self._trail.pop(0)
+        target = self._trail[0] if self._trail else None
+        if target is None and not expert.visible and self._remember:
+            target = self._remembered_next(me.last_goal)
+        if target is None:
+            return np.zeros(5)
+        return self._navigator.act(snapshot, player, target)
+
+
+def random_policy(env, seed: int = 0) -> RandomActor:
+    return RandomActor(seed)
+
+
+def solo_oracle(env) -> PrivilegedActor:
+    return PrivilegedActor(env, ExpertBot(speed=14.0))
+
+
+def follower(env) -> PrivilegedActor:
+    return PrivilegedActor(env, Follower(remember=False))
+
+
+def follow_and_remember(env) -> PrivilegedActor:
+    return PrivilegedActor(env, Follower(remember=True))
+
+
+BASELINES = {
+    "random": random_policy,
+    "oracle": solo_oracle,
+    "follower": follower,
+    "remember": follow_and_remember,
+}

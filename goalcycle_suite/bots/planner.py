@@ -1,0 +1,151 @@
+"""Grid path planning over a world layout (pure numpy and numba, no MuJoCo).
+
+The expert bot plans once per episode: for every goal, a Dijkstra distance field over a
+0.5 m grid of the world, in which pillars (grown by the avatar's radius) and the barrier
+are walls, logs cost a little extra (they take a jump or a crouch), steep ground costs
+more, and the other goals cost a lot (entering one would be a mistake). Each step the bot
+then follows the field downhill a few cells ahead, which costs microseconds.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numba
+import numpy as np
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.arenas.layout import WorldLayout
+
+GRID_CELL = 0.5
+_PILLAR_MARGIN = dims.AVATAR_RADIUS + 0.2
+_BARRIER_MARGIN = dims.AVATAR_RADIUS + 0.2
+_LOG_COST = 3.0          # metres of detour a log crossing is worth avoiding
+_OTHER_GOAL_COST = 60.0  # per cell inside a goal that is not the target
+_SLOPE_COST = 2.0        # extra cost per cell at 45 degrees
+
+_NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)],
+                       dtype=np.int64)
+_STEP_LENGTHS = np.hypot(_NEIGHBOURS[:, 0], _NEIGHBOURS[:, 1]).astype(np.float64)
+
+
+@numba.njit(cache=True)
+def _dijkstra(cell_cost, sources, neighbours, step_lengths):
+    """Distances (in metres-equivalent) from every cell to the nearest source cell."""
+    rows, cols = cell_cost.shape
+    dist = np.full((rows, cols), np.inf)
+    heap = [(0.0, 0)]
+    heap.pop()
+    for k in range(sources.shape[0]):
+        r, c = sources[k, 0], sources[k, 1]
+        dist[r, c] = 0.0
+        heapq.heappush(heap, (0.0, r * cols + c))
+    while len(heap) > 0:
+        d, index = heapq.heappop(heap)
+        r = index // cols
+        c = index % cols
+        if d > dist[r, c]:
+            continue
+        for k in range(neighbours.shape[0]):
+            rr = r + neighbours[k, 0]
+            cc = c + neighbours[k, 1]
+            if rr < 0 or rr >= rows or cc < 0 or cc >= cols:
+                continue
+            cost = cell_cost[rr, cc]
+            if not np.isfinite(cost):
+                continue
+            # Diagonal moves may not cut the corner of a wall.
+            if neighbours[k, 0] != 0 and neighbours[k, 1] != 0:
+                if not (np.isfinite(cell_cost[r, cc]) and np.isfinite(cell_cost[rr, c])):
+                    continue
+            nd = d + step_lengths[k] * (0.5 * (cell_cost[r, c] + cost))
+            if nd < dist[rr, cc]:
+                dist[rr, cc] = nd
+                heapq.heappush(heap, (nd, rr * cols + cc))
+    return dist
+
+
+@numba.njit(cache=True)
+def _descend(dist, row, col, steps, neighbours):
+    """Follows the field downhill from (row, col) for `steps` cells; returns the cell."""
+    rows, cols = dist.shape
+    for _ in range(steps):
+        best = dist[row, col]
+        best_r, best_c = row, col
+        for k in range(neighbours.shape[0]):
+            rr = row + neighbours[k, 0]
+            cc = col + neighbours[k, 1]
+            if 0 <= rr < rows and 0 <= cc < cols and dist[rr, cc] < best:
+                best = dist[rr, cc]
+                best_r, best_c = rr, cc
+        if best_r == row and best_c == col:
+            break
+        row, col = best_r, best_c
+    return row, col
+
+
+class GoalPlanner:
+    """Distance fields to every goal of one layout, and waypoints along them."""
+
+    def __init__(self, layout: WorldLayout, cell: float = GRID_CELL):
+        w = layout.params.world_size
+        self.cell = cell
+        self.size = int(np.ceil(w / cell))
+        self.origin = -w / 2
+        centres = self.origin + cell * (np.arange(self.size) + 0.5)
+        xs, ys = np.meshgrid(centres, centres)  # rows follow y, columns follow x
+        base = np.ones((self.size, self.size))
+        base += _SLOPE_COST * np.tan(np.radians(layout.terrain.slope_deg_at(xs, ys)))
+        walls = (np.abs(xs) > w / 2 - _BARRIER_MARGIN) | (np.abs(ys) > w / 2 - _BARRIER_MARGIN)
+        for x, y, _, radius in layout.pillars:
+            walls |= np.hypot(xs - x, ys - y) < radius + _PILLAR_MARGIN
+        self.near_log = np.zeros_like(walls)
+        for x, y, _, yaw, half, _ in layout.logs:
+            along = (xs - x) * np.cos(yaw) + (ys - y) * np.sin(yaw)
+            across = -(xs - x) * np.sin(yaw) + (ys - y) * np.cos(yaw)
+            self.near_log |= (np.abs(along) <= half) & \
+                (np.abs(across) < dims.LOG_RADIUS + dims.AVATAR_RADIUS)
+        base = np.where(self.near_log, base + _LOG_COST, base)
+        base[walls] = np.inf
+        self.walls = walls
+        goals = layout.goal_positions
+        radius = layout.goal_radius
+        inside = [np.hypot(xs - g[0], ys - g[1]) < radius + dims.AVATAR_RADIUS for g in goals]
+        self.fields = []
+        for target in range(len(goals)):
+            cost = base.copy()
+            for other in range(len(goals)):
+                if other != target:
+                    cost[inside[other] & np.isfinite(cost)] += _OTHER_GOAL_COST
+            core = np.hypot(xs - goals[target, 0], ys - goals[target, 1]) < radius - 0.5
+            sources = np.argwhere(core & np.isfinite(cost))
+            if len(sources) == 0:  # a goal hemmed in by pillars: aim at its centre cell
+                sources = np.array([self.cell_of(goals[target, :2])])
+            self.fields.append(_dijkstra(cost, sources.astype(np.int64), _NEIGHBOURS, _STEP_LENGTHS))
+
+    def cell_of(self, xy) -> tuple[int, int]:
+        col = int(np.clip((xy[0] - self.origin) // self.cell, 0, self.size - 1))
+        row = int(np.clip((xy[1] - self.origin) // self.cell, 0, self.size - 1))
+        return row, col
+
+    def centre_of(self, row: int, col: int) -> np.ndarray:
+        return np.array([self.origin + self.cell * (col + 0.5), self.origin + self.cell * (row + 0.5)])
+
+    def distance_to_go(self, target: int, xy) -> float:
+        return float(self.fields[target][self.cell_of(xy)])
+
+    def waypoint(self, target: int, xy, lookahead: int = 4) -> np.ndarray | None:
+        """A point `lookahead` cells down the target's field; None when it is unreachable."""
+        field = self.fields[target]
+        row, col = self.cell_of(xy)
+        if not np.isfinite(field[row, col]):
+            # Pushed into a grown wall: start from the best reachable neighbour.
+            best, start = np.inf, (row, col)
+            for dr, dc in _NEIGHBOURS:
+                r, c = start[0] + dr, start[1] + dc
+                if 0 <= r < self.size and 0 <= c < self.size and field[r, c] < best:
+                    best, row, col = field[r, c], r, c
+            if not np.isfinite(best):
+                return None
+        row, col = _descend(field, row, col, lookahead, _NEIGHBOURS)
+        return self.centre_of(row, col)

@@ -1,0 +1,113 @@
+"""The paper's cultural transmission (CT) metric.
+
+    CT = 1/2 (A_full - A_solo) / E + 1/2 (A_half - A_solo) / E
+
+E: the expert's score with no dropout; A_full, A_solo, A_half: the agent's scores with
+the expert present all episode ("no" dropout), never ("full") and for the first half
+("half"). An independent agent scores CT ~ 0, a pure follower ~ 0.75, and an agent that
+follows and then remembers ~ 1.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import math
+import multiprocessing
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from goalcycle_suite import suite
+
+
+def cultural_transmission(expert: float, full: float, solo: float, half: float) -> float:
+    """The paper's CT metric for one task; the expert's score must be positive."""
+    values = {"expert": expert, "full": full, "solo": solo, "half": half}
+    for name, value in values.items():
+        if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+            raise ValueError(f"{name}={value!r} must be a finite number")
+    if expert <= 0:
+        raise ValueError(f"expert={expert!r}: CT needs the expert's score E > 0 "
+                         "(an expert that scores nothing demonstrates nothing)")
+    return 0.5 * (full - solo) / expert + 0.5 * (half - solo) / expert
+
+
+@dataclasses.dataclass(frozen=True)
+class SeedResult:
+    seed: int
+    expert: float
+    full: float
+    solo: float
+    half: float
+    ct: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CTResult:
+    """CT averaged over seeds (the paper's uniform average over tasks), with the parts."""
+
+    ct: float
+    expert: float
+    full: float
+    solo: float
+    half: float
+    per_seed: tuple[SeedResult, ...]
+
+    @property
+    def ct_std(self) -> float:
+        return float(np.std([s.ct for s in self.per_seed]))
+
+
+def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]) -> tuple[float, float]:
+    """One episode; returns (the focal player's score, the first co-player's score)."""
+    env = suite.load("goalcycle", task, task_kwargs={**task_kwargs, "random": seed})
+    actor = make_actor(env)
+    timestep = env.reset()
+    actor.observe_first(timestep)
+    while not timestep.last():
+        action = actor.select_action(timestep.observation)
+        timestep = env.step(action)
+        actor.observe(action, timestep)
+    players = env.task.snapshot(env.physics).players
+    expert = players[1].score if len(players) > 1 else float("nan")
+    env.close()
+    return players[0].score, expert
+
+
+def _seed_result(make_actor, task, seed, task_kwargs) -> SeedResult:
+    kwargs = dict(task_kwargs or {})
+    kwargs.setdefault("coplayer", "bot")
+    # The same seed gives the same world, game and bot in all three episodes.
+    full, expert = run_episode(make_actor, task, seed, {**kwargs, "dropout": "no"})
+    solo, _ = run_episode(make_actor, task, seed, {**kwargs, "dropout": "full"})
+    half, _ = run_episode(make_actor, task, seed, {**kwargs, "dropout": "half"})
+    if expert <= 0:
+        raise ValueError(f"task {task!r} seed {seed}: the expert scored {expert}; CT needs E > 0")
+    return SeedResult(seed, expert, full, solo, half, cultural_transmission(expert, full, solo, half))
+
+
+def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[int] = range(8),
+               task_kwargs: Mapping[str, Any] | None = None, workers: int = 1) -> CTResult:
+    """CT of the actors `make_actor(env)` builds, on `task`, one world per seed.
+
+    `make_actor(env)` is called once per episode with the env it will play in and returns
+    an Acme-style actor (observe_first, select_action, observe). With workers > 1 the
+    seeds run in separate processes (make_actor must then be picklable); every episode
+    is fixed by its seed, so the result does not depend on the number of workers.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must name at least one seed")
+    if workers < 1:
+        raise ValueError(f"workers={workers!r} must be >= 1")
+    if workers == 1:
+        results = [_seed_result(make_actor, task, s, task_kwargs) for s in seeds]
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            results = list(pool.map(_seed_result, [make_actor] * len(seeds), [task] * len(seeds),
+                                    seeds, [task_kwargs] * len(seeds)))
+    mean = lambda field: float(np.mean([getattr(r, field) for r in results]))
+    return CTResult(ct=mean("ct"), expert=mean("expert"), full=mean("full"), solo=mean("solo"),
+                    half=mean("half"), per_seed=tuple(results))
