@@ -130,6 +130,27 @@ def headroom(model, data, handles: AvatarHandles, position: np.ndarray) -> float
     return np.inf if d < 0 else d
 
 
+def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: float) -> None:
+    """Caps the drive force's norm, not each world axis, at AVATAR_MASS * MAX_DRIVE_ACCEL.
+
+    Each velocity actuator drives one world axis and MuJoCo clamps each one to its own
+    force range, which alone would make a square cap: up to sqrt(2) times the
+    acceleration along the world diagonals, and a saturated drive pushing at 45 degrees
+    whatever the heading. Splitting the cap between the axes in proportion to the
+    velocity error (at the start of each control step) keeps the force along the error
+    and its norm within the cap; below saturation the split changes nothing.
+    """
+    force = dims.AVATAR_MASS * dims.MAX_DRIVE_ACCEL
+    error = np.hypot(error_x, error_y)
+    if error > 0.0:
+        cap_x, cap_y = force * abs(error_x) / error, force * abs(error_y) / error
+    else:
+        cap_x = cap_y = force
+    ranges = model.actuator_forcerange
+    ranges[handles.ctrl[0]] = (-cap_x, cap_x)
+    ranges[handles.ctrl[1]] = (-cap_y, cap_y)
+
+
 def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
                  action: np.ndarray) -> None:
     """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes."""
@@ -140,8 +161,11 @@ def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
     if norm > 1.0:  # diagonal input is no faster than straight input
         forward, strafe = forward / norm, strafe / norm
     c, s = np.cos(yaw), np.sin(yaw)
-    data.ctrl[handles.ctrl[0]] = dims.MAX_SPEED * (c * forward - s * strafe)
-    data.ctrl[handles.ctrl[1]] = dims.MAX_SPEED * (s * forward + c * strafe)
+    target_x = dims.MAX_SPEED * (c * forward - s * strafe)
+    target_y = dims.MAX_SPEED * (s * forward + c * strafe)
+    data.ctrl[handles.ctrl[0]] = target_x
+    data.ctrl[handles.ctrl[1]] = target_y
+    limit_drive_force(model, handles, target_x - data.qvel[qvel[0]], target_y - data.qvel[qvel[1]])
     data.qvel[qvel[3]] = dims.MAX_TURN_RATE * action[2]
     state.pitch = float(np.clip(state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * action[3],
                                 -dims.MAX_PITCH, dims.MAX_PITCH))

@@ -164,6 +164,8 @@ class ExpertBot(CoPlayer):
             # Start with the nearest goal of the route.
             distances = [self._navigator.planner.distance_to_go(g, me.position) for g in self._route]
             self._target_index = int(np.argmin(distances))
+            if self._route[self._target_index] == me.last_goal:  # already there: go on
+                self._target_index = (self._target_index + 1) % len(self._route)
         elif me.last_goal != self._last_seen_goal and me.last_goal == self.current_target():
             self._target_index = (self._target_index + 1) % len(self._route)
         self._last_seen_goal = me.last_goal

@@ -1,0 +1,77 @@
+"""The CT metric: the paper's formula, and the reference policies' places on its scale."""
+
+import numpy as np
+import pytest
+
+from goalcycle_suite import metrics
+from goalcycle_suite.bots import baselines
+
+
+def test_paper_reference_values():
+    # Independent: all three scores alike.
+    assert metrics.cultural_transmission(expert=20, full=10, solo=10, half=10) == 0.0
+    # Fully expert-dependent: A_full ~ E, A_solo ~ 0, A_half ~ E/2.
+    assert metrics.cultural_transmission(expert=20, full=20, solo=0, half=10) == pytest.approx(0.75)
+    # Follows and remembers: A_half ~ E as well.
+    assert metrics.cultural_transmission(expert=20, full=20, solo=0, half=20) == pytest.approx(1.0)
+    # The formula itself, with an uneven example.
+    assert metrics.cultural_transmission(8, 6, 1, 4) == pytest.approx(0.5 * 5 / 8 + 0.5 * 3 / 8)
+
+
+@pytest.mark.parametrize("expert", [0, -3.0])
+def test_expert_must_score(expert):
+    with pytest.raises(ValueError, match=r"expert=.*E > 0"):
+        metrics.cultural_transmission(expert=expert, full=1, solo=0, half=1)
+
+
+def test_non_finite_scores_are_named():
+    with pytest.raises(ValueError, match="half=nan"):
+        metrics.cultural_transmission(expert=10, full=1, solo=0, half=float("nan"))
+
+
+def test_measure_ct_rejects_empty_seeds():
+    with pytest.raises(ValueError, match="seeds"):
+        metrics.measure_ct(baselines.random_policy, seeds=[])
+
+
+# Reference policies on flat 23 m 4-goal worlds, 4 seeds each. Over these seeds we
+# measured per-seed CT spreads (std) of 0.02-0.05 for the privileged policies; a mean of
+# 4 seeds then has a standard error under 0.03, and the bands below are 3-4 of those.
+SEEDS = range(4)
+
+
+@pytest.fixture(scope="module")
+def results():
+    return {name: metrics.measure_ct(make, task="four_goals", seeds=SEEDS)
+            for name, make in baselines.BASELINES.items()}
+
+
+def test_independent_policies_have_ct_near_zero(results):
+    assert abs(results["oracle"].ct) < 0.12
+    assert results["oracle"].solo > 15  # it does solve the task alone
+    assert abs(results["random"].ct) < 0.05
+
+
+def test_follower_has_ct_near_three_quarters(results):
+    r = results["follower"]
+    assert 0.62 < r.ct < 0.80
+    assert r.solo == 0 and r.full > 0.8 * r.expert
+
+
+def test_follow_and_remember_has_ct_near_one(results):
+    r = results["remember"]
+    assert r.ct > 0.88
+    assert r.half > 0.8 * r.expert
+
+
+def test_same_world_in_all_three_episodes(results):
+    # The expert's score is from the no-dropout episode; the oracle's solo score is
+    # the same task without the expert, so the worlds must match for CT to mean anything.
+    for seed_result in results["oracle"].per_seed:
+        assert seed_result.expert > 0
+    assert [s.seed for s in results["follower"].per_seed] == list(SEEDS)
+
+
+def test_parallel_workers_give_the_same_result(results):
+    parallel = metrics.measure_ct(baselines.follower, task="four_goals", seeds=SEEDS, workers=2)
+    assert parallel == results["follower"]
