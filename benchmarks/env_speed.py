@@ -6,7 +6,9 @@ For each task (one co-player, random focal actions, one process pinned to one co
   ours: env.step through dm_env, LIDAR, game rules and the co-player's controller;
   raw:  the same compiled model stepped with mujoco.mj_step for the same substeps plus
         one mj_multiRay of 196 rays from the avatar (all geoms, heightfield included).
-Prints medians over repeats, the ratio ours/raw time per step, and resident memory.
+  no co-player: the same task with coplayer="none", for the expert bot's share of the cost.
+Prints medians over repeats, the ratio ours/raw time per step, the steps/s with the bot
+as a share of those without it, and resident memory.
 """
 
 from __future__ import annotations
@@ -67,13 +69,18 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1.0, 1.0, size=(args.steps, 5))
-    print(f"{'task':<22}{'ours steps/s':>14}{'raw steps/s':>14}{'ratio':>8}")
+    print(f"{'task':<22}{'ours steps/s':>14}{'raw steps/s':>14}{'ratio':>8}"
+          f"{'no co-player':>14}{'bot share':>11}")
     for task in TASKS:
         env = suite.load("goalcycle", task, task_kwargs={"random": 1})
+        alone = suite.load("goalcycle", task, task_kwargs={"random": 1, "coplayer": "none"})
         time_env(env, actions[:200])  # compile and warm up
+        time_env(alone, actions[:200])
         ours = statistics.median(time_env(env, actions) for _ in range(args.repeats))
         raw = statistics.median(time_raw(env, args.steps) for _ in range(args.repeats))
-        print(f"{task:<22}{1 / ours:>14,.0f}{1 / raw:>14,.0f}{ours / raw:>8.2f}")
+        solo = statistics.median(time_env(alone, actions) for _ in range(args.repeats))
+        print(f"{task:<22}{1 / ours:>14,.0f}{1 / raw:>14,.0f}{ours / raw:>8.2f}"
+              f"{1 / solo:>14,.0f}{solo / ours:>10.0%}")
     print(f"peak resident memory: {resident_mb():.0f} MB (this process, both environments)")
 
 

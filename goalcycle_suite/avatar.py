@@ -9,6 +9,8 @@ directly; looking only tilts the first-person camera (the LIDAR covers the whole
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 from dm_control import composer, mjcf
@@ -124,10 +126,53 @@ _SENSED_ONLY = np.array([i == GROUP_SENSED for i in range(6)], dtype=np.uint8)
 
 
 def headroom(model, data, handles: AvatarHandles, position: np.ndarray) -> float:
-    """Free height above the sphere's centre (obstacles and avatars only)."""
+    """Free height straight above `position`, up to the first sensed geom (goals included).
+
+    A single ray: `room_to_stand` is what decides whether a crouched avatar can stand.
+    """
     geomid = np.zeros(1, dtype=np.int32)
     d = mujoco.mj_ray(model, data, position, _UP, _SENSED_ONLY, 1, handles.body_id, geomid)
     return np.inf if d < 0 else d
+
+
+_GROUND_TYPES = (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD))
+STAND_TOLERANCE = 0.01  # m of overlap a standing-up sphere may have (contact slop)
+
+
+def room_to_stand(model, data, handles: AvatarHandles, position: np.ndarray) -> bool:
+    """True when the standing sphere would overlap nothing the avatar collides with.
+
+    The standing sphere has the full radius and its centre `AVATAR_RADIUS -
+    CROUCH_RADIUS` above the crouched one (the feet stay put). Pillars, logs, the barrier
+    and visible co-players count, wherever they touch it (above or beside); goals and
+    other non-colliding geoms do not, nor does the ground under the feet. Standing up
+    into an obstacle would leave a deep overlap that the contact solver resolves with a
+    kick of the order of a metre.
+    """
+    g = handles.geom_id
+    centre = np.array([position[0], position[1],
+                       position[2] + dims.AVATAR_RADIUS - dims.CROUCH_RADIUS])
+    contype, conaffinity = model.geom_contype[g], model.geom_conaffinity[g]
+    collides = ((model.geom_contype & conaffinity) | (model.geom_conaffinity & contype)) != 0
+    near = (np.linalg.norm(data.geom_xpos - centre, axis=1)
+            < model.geom_rbound + dims.AVATAR_RADIUS + STAND_TOLERANCE)
+    candidates = np.flatnonzero(collides & near & (model.geom_bodyid != handles.body_id)
+                                & ~np.isin(model.geom_type, _GROUND_TYPES))
+    if candidates.size == 0:
+        return True
+    # Try the standing sphere in place, then put the crouched one back.
+    saved_pos = data.geom_xpos[g].copy()
+    saved_radius = float(model.geom_size[g, 0])
+    data.geom_xpos[g] = centre
+    set_radius(model, handles, dims.AVATAR_RADIUS)
+    try:
+        for other in candidates:
+            if mujoco.mj_geomDistance(model, data, g, int(other), 1.0, None) < -STAND_TOLERANCE:
+                return False
+        return True
+    finally:
+        data.geom_xpos[g] = saved_pos
+        set_radius(model, handles, saved_radius)
 
 
 def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: float) -> None:
@@ -155,20 +200,20 @@ def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
                  action: np.ndarray) -> None:
     """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes."""
     qpos, qvel = handles.qpos, handles.qvel
-    yaw = data.qpos[qpos[3]]
-    forward, strafe = action[0], action[1]
-    norm = np.hypot(forward, strafe)
+    yaw = float(data.qpos[qpos[3]])
+    forward, strafe = float(action[0]), float(action[1])
+    norm = math.hypot(forward, strafe)
     if norm > 1.0:  # diagonal input is no faster than straight input
         forward, strafe = forward / norm, strafe / norm
-    c, s = np.cos(yaw), np.sin(yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
     target_x = dims.MAX_SPEED * (c * forward - s * strafe)
     target_y = dims.MAX_SPEED * (s * forward + c * strafe)
     data.ctrl[handles.ctrl[0]] = target_x
     data.ctrl[handles.ctrl[1]] = target_y
     limit_drive_force(model, handles, target_x - data.qvel[qvel[0]], target_y - data.qvel[qvel[1]])
     data.qvel[qvel[3]] = dims.MAX_TURN_RATE * action[2]
-    state.pitch = float(np.clip(state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * action[3],
-                                -dims.MAX_PITCH, dims.MAX_PITCH))
+    pitch = state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * float(action[3])
+    state.pitch = min(max(pitch, -dims.MAX_PITCH), dims.MAX_PITCH)
 
     posture = action[4]
     drop = dims.AVATAR_RADIUS - dims.CROUCH_RADIUS
@@ -179,9 +224,8 @@ def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
             data.qpos[qpos[2]] -= drop
         return
     if state.crouched:
-        position = data.qpos[qpos[:3]]
-        if headroom(model, data, handles, position) <= dims.AVATAR_RADIUS + drop + 0.05:
-            return  # something overhead: stay crouched
+        if not room_to_stand(model, data, handles, data.qpos[qpos[:3]]):
+            return  # something in the way: stay crouched
         state.crouched = False
         set_radius(model, handles, dims.AVATAR_RADIUS)
         data.qpos[qpos[2]] += drop

@@ -8,6 +8,7 @@ and physics as the focal player's. Controllers see the task's privileged `Snapsh
 from __future__ import annotations
 
 import abc
+import math
 
 import numpy as np
 
@@ -34,16 +35,14 @@ def steer_towards(position: np.ndarray, yaw: float, target: np.ndarray,
     is straight whichever way the avatar faces; the turn command turns it to face the
     way it goes, in proportion to the heading error.
     """
-    delta = target[:2] - position[:2]
-    distance = float(np.hypot(*delta))
+    dx, dy = float(target[0] - position[0]), float(target[1] - position[1])
     action = np.zeros(5)
-    if distance < 1e-6:
+    if math.hypot(dx, dy) < 1e-6:
         return action
-    heading_error = np.arctan2(delta[1], delta[0]) - yaw
-    heading_error = (heading_error + np.pi) % (2 * np.pi) - np.pi
-    action[0] = speed_fraction * np.cos(heading_error)
-    action[1] = speed_fraction * np.sin(heading_error)
-    action[2] = np.clip(3.0 * heading_error, -1.0, 1.0)
+    heading_error = (math.atan2(dy, dx) - yaw + math.pi) % (2 * math.pi) - math.pi
+    action[0] = speed_fraction * math.cos(heading_error)
+    action[1] = speed_fraction * math.sin(heading_error)
+    action[2] = min(max(3.0 * heading_error, -1.0), 1.0)
     return action
 
 

@@ -29,6 +29,7 @@ PILLAR_DIAMETER_RANGE = (0.75, 2.25)
 LOG_LENGTH = 16.0
 LOG_RADIUS = 0.5           # a lying log's top is 1 m up: as high as a standing avatar
 RAISED_LOG_CLEARANCE = 0.7  # gap under a raised log: crouched (0.5 m) fits, standing (1 m) does not
+RAISED_LOG_RADIUS = 1.0    # thick enough that a jump (centre up to 2.04 m) cannot roll over it
 RAISED_LOG_FRACTION = 0.2  # "a minority" of the logs are raised
 VERTICAL_MAX_SLOPE_DEG = 10.0
 HORIZONTAL_MAX_SLOPE_DEG = 30.0
@@ -56,3 +57,7 @@ VIEW_DISTANCE = 128.0
 TERRAIN_CELL = 0.5
 BARRIER_HEIGHT = 8.0
 BARRIER_THICKNESS = 0.5
+
+
+def log_radius(raised: bool) -> float:
+    return RAISED_LOG_RADIUS if raised else LOG_RADIUS

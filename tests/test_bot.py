@@ -75,7 +75,7 @@ def walled_world(raised: bool):
         "episode_length": 900, "uniform_topology": False})
     env.reset()
     layout = env.task.layout
-    z = dims.LOG_RADIUS + (dims.RAISED_LOG_CLEARANCE if raised else 0.0)
+    z = dims.log_radius(raised) + (dims.RAISED_LOG_CLEARANCE if raised else 0.0)
     logs = np.array([[0.0, 0.0, z, 0.0, 8.0, float(raised)]])
     goals = np.array([[-4.5, 4.5, 0.5], [4.5, 4.5, 0.5], [4.5, -4.5, 0.5], [-4.5, -4.5, 0.5]])
     layout = dataclasses.replace(

@@ -119,7 +119,7 @@ def test_obstacle_shapes():
     assert 0 < raised.mean() < 0.5  # a minority
     # Lying logs rest on the flat ground; raised ones leave a crouch-height gap.
     np.testing.assert_allclose(logs[~raised, 2], dims.LOG_RADIUS)
-    np.testing.assert_allclose(logs[raised, 2], dims.LOG_RADIUS + dims.RAISED_LOG_CLEARANCE)
+    np.testing.assert_allclose(logs[raised, 2], dims.RAISED_LOG_RADIUS + dims.RAISED_LOG_CLEARANCE)
     # Every log lies inside the barrier.
     for x, y, _, yaw, half, _ in logs:
         for sign in (-1, 1):

@@ -58,6 +58,10 @@ class GoalCycleArena(composer.Arena):
         w = params.world_size
         root.option.timestep = dims.PHYSICS_TIMESTEP
         root.option.gravity = (0, 0, -9.81)
+        # Obstacles move at run time (written into the model each episode), but MuJoCo's
+        # midphase prunes the world body's geoms with boxes computed at compile time, and
+        # would miss their contacts. Without it, broadphase boxes are always current.
+        root.option.flag.midphase = "disable"
         root.visual.headlight.ambient = (0.4, 0.4, 0.4)
         root.visual.map.zfar = 400.0
         root.statistic.extent = w
@@ -159,12 +163,13 @@ class GoalCycleArena(composer.Arena):
             gid = physics.bind(geom).element_id
             if i < len(layout.logs):
                 x, y, z, yaw, half_length, raised = layout.logs[i]
-                # A capsule's axis is its local z: turn it horizontal, then yaw it.
+                # A capsule's axis is its local z: turn it horizontal about the world's y,
+                # then yaw it about the world's z (upper case: extrinsic axes).
                 quat = np.empty(4)
-                mjlib.mju_euler2Quat(quat, np.array([0.0, np.pi / 2, yaw]), "xyz")
-                bounds = _capsule_bounds(dims.LOG_RADIUS, half_length - dims.LOG_RADIUS)
-                self._place(model, gid, (x, y, z), quat,
-                            (dims.LOG_RADIUS, half_length - dims.LOG_RADIUS), bounds,
+                mjlib.mju_euler2Quat(quat, np.array([0.0, np.pi / 2, yaw]), "XYZ")
+                radius = dims.log_radius(bool(raised))
+                size = (radius, max(half_length - radius, 0.05))
+                self._place(model, gid, (x, y, z), quat, size, _capsule_bounds(*size),
                             _RAISED_LOG_RGBA if raised else _LOG_RGBA)
             else:
                 self._park(model, gid)

@@ -126,7 +126,7 @@ def _sample_logs(params: TaskParams, terrain: Terrain, rng: np.random.Generator)
         ts = np.linspace(0.0, 1.0, max(2, int(2 * half_length / terrain.cell) + 2))
         axis_points = a[None] + ts[:, None] * (b - a)[None]
         ground = float(terrain.height_at(axis_points[:, 0], axis_points[:, 1]).max())
-        z = ground + dims.LOG_RADIUS + (dims.RAISED_LOG_CLEARANCE if raised else 0.0)
+        z = ground + dims.log_radius(raised) + (dims.RAISED_LOG_CLEARANCE if raised else 0.0)
         rows.append((centre[0], centre[1], z, yaw, half_length, float(raised)))
     return np.asarray(rows, dtype=float).reshape(-1, 6)
 
@@ -139,7 +139,9 @@ def _distance_to_logs(xy: np.ndarray, logs: np.ndarray) -> float:
     rel = xy[None] - centres
     along = np.clip(np.sum(rel * directions, axis=1), -logs[:, 4], logs[:, 4])
     nearest = centres + along[:, None] * directions
-    return float(np.min(np.linalg.norm(xy[None] - nearest, axis=1)))
+    # Distance to each log's surface, so thick raised logs keep their room too.
+    radii = np.where(logs[:, 5] == 1, dims.RAISED_LOG_RADIUS, dims.LOG_RADIUS)
+    return float(np.min(np.linalg.norm(xy[None] - nearest, axis=1) - radii + dims.LOG_RADIUS))
 
 
 def _clear_of_obstacles(xy: np.ndarray, pillars: np.ndarray, logs: np.ndarray,

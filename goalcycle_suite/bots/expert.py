@@ -49,13 +49,15 @@ class Navigator:
         along = rel[:, 0] * c + rel[:, 1] * s
         across = -rel[:, 0] * s + rel[:, 1] * c
         near = (np.abs(across) < _LOG_REACTION) & (np.abs(along) < logs[:, 4] + dims.AVATAR_RADIUS)
+        raised = logs[:, 5] == 1
+        if np.any(raised & (np.abs(across) < _LOG_REACTION + dims.RAISED_LOG_RADIUS)
+                  & (np.abs(along) < logs[:, 4] + dims.AVATAR_RADIUS)):
+            return -1.0
         if not near.any():
             return 0.0
-        if np.any(near & (logs[:, 5] == 1)):
-            return -1.0
         # Jump only when heading at the log, not when walking alongside or away from it.
         towards = -(heading[0] * -s + heading[1] * c) * np.sign(across)
-        return 1.0 if np.any(near & (towards > 0.2) & (np.abs(across) < _LOG_REACTION - 0.4)) else 0.0
+        return 1.0 if np.any(near & ~raised & (towards > 0.2) & (np.abs(across) < _LOG_REACTION - 0.4)) else 0.0
 
     def act(self, snapshot: Snapshot, player: int, target: int) -> np.ndarray:
         me = snapshot.players[player]
@@ -166,8 +168,13 @@ class ExpertBot(CoPlayer):
             self._target_index = int(np.argmin(distances))
             if self._route[self._target_index] == me.last_goal:  # already there: go on
                 self._target_index = (self._target_index + 1) % len(self._route)
-        elif me.last_goal != self._last_seen_goal and me.last_goal == self.current_target():
-            self._target_index = (self._target_index + 1) % len(self._route)
+        elif me.last_goal != self._last_seen_goal:
+            if me.last_goal == self.current_target():
+                self._target_index = (self._target_index + 1) % len(self._route)
+            elif me.last_goal in self._route:
+                # Entered the wrong goal: it is now the game's first goal, so carry on
+                # from it along the route, which fixes the route's direction again.
+                self._target_index = (self._route.index(me.last_goal) + 1) % len(self._route)
         self._last_seen_goal = me.last_goal
         return self.current_target()
 

@@ -100,17 +100,18 @@ class GoalPlanner:
         for x, y, _, radius in layout.pillars:
             walls |= np.hypot(xs - x, ys - y) < radius + _PILLAR_MARGIN
         self.near_log = np.zeros_like(walls)
-        for x, y, _, yaw, half, _ in layout.logs:
+        for x, y, _, yaw, half, raised in layout.logs:
             along = (xs - x) * np.cos(yaw) + (ys - y) * np.sin(yaw)
             across = -(xs - x) * np.sin(yaw) + (ys - y) * np.cos(yaw)
             self.near_log |= (np.abs(along) <= half) & \
-                (np.abs(across) < dims.LOG_RADIUS + dims.AVATAR_RADIUS)
+                (np.abs(across) < dims.log_radius(bool(raised)) + dims.AVATAR_RADIUS)
         base = np.where(self.near_log, base + _LOG_COST, base)
         base[walls] = np.inf
         self.walls = walls
         goals = layout.goal_positions
         radius = layout.goal_radius
-        inside = [np.hypot(xs - g[0], ys - g[1]) < radius + dims.AVATAR_RADIUS for g in goals]
+        # The avoided zone is wider than the sphere: inertia carries the avatar off its path.
+        inside = [np.hypot(xs - g[0], ys - g[1]) < radius + dims.AVATAR_RADIUS + 0.75 for g in goals]
         self.fields = []
         for target in range(len(goals)):
             cost = base.copy()
@@ -124,8 +125,10 @@ class GoalPlanner:
             self.fields.append(_dijkstra(cost, sources.astype(np.int64), _NEIGHBOURS, _STEP_LENGTHS))
 
     def cell_of(self, xy) -> tuple[int, int]:
-        col = int(np.clip((xy[0] - self.origin) // self.cell, 0, self.size - 1))
-        row = int(np.clip((xy[1] - self.origin) // self.cell, 0, self.size - 1))
+        # Plain arithmetic: this runs every step, where numpy's per-call cost dominates.
+        last = self.size - 1
+        col = min(max(int((float(xy[0]) - self.origin) // self.cell), 0), last)
+        row = min(max(int((float(xy[1]) - self.origin) // self.cell), 0), last)
         return row, col
 
     def centre_of(self, row: int, col: int) -> np.ndarray:

@@ -130,6 +130,8 @@ class GoalCycleTask(composer.Task):
         self._xyz_adr = np.stack([h.qpos[:3] for h in self._handles])
         self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
         self._states = [AvatarState() for _ in self._avatars]
+        self._avatar_obs = np.zeros(3, dtype=np.float32)
+        self._avatar_seen = False
 
     def use_layout(self, layout: WorldLayout | None) -> None:
         """Plays every following episode in `layout` (hand-built scenes, probes); None undoes it."""
@@ -171,6 +173,7 @@ class GoalCycleTask(composer.Task):
         self._dropout = dropout.make_schedule(self._params, rng)
         coplayer_visible = self._dropout.initial_visible()
         self._set_coplayers_visible(model, coplayer_visible)
+        self._update_avatar_sensor(data)
         snapshot = self.snapshot(physics)
         for i, controller in enumerate(self._coplayers, start=1):
             controller.initialize_episode(snapshot, i, random_state)
@@ -196,6 +199,7 @@ class GoalCycleTask(composer.Task):
             visible = self._dropout.next_visible(self._step_count)
             if visible != self._states[1].visible:
                 self._set_coplayers_visible(model, visible)
+        self._update_avatar_sensor(data)
 
     def get_reward(self, physics):
         return self._focal_reward
@@ -243,24 +247,21 @@ class GoalCycleTask(composer.Task):
         return self._lidar_buffer.reshape(dims.LIDAR_ROWS, dims.LIDAR_COLS,
                                           dims.LIDAR_CHANNELS).copy()
 
-    def _nearest_visible_coplayer(self, physics):
-        if len(self._handles) == 1 or not self._states[1].visible:
-            return None
-        qpos = physics.data.qpos
-        positions = qpos[self._xyz_adr]
-        offsets = positions[1:] - positions[0]
-        nearest = int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))
-        return offsets[nearest]
+    def _update_avatar_sensor(self, data) -> None:
+        """The AVATAR sensor, read once per step by both of its observables."""
+        self._avatar_obs = np.zeros(3, dtype=np.float32)
+        self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
+        if self._avatar_seen:
+            positions = data.qpos[self._xyz_adr]
+            offsets = positions[1:] - positions[0]
+            nearest = offsets[int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))]
+            self._avatar_obs[:] = egocentric(nearest, data.qpos[self._yaw_adr[0]])
 
     def _observe_avatar(self, physics):
-        offset = self._nearest_visible_coplayer(physics)
-        if offset is None:
-            return np.zeros(3, dtype=np.float32)
-        yaw = physics.data.qpos[self._yaw_adr[0]]
-        return egocentric(offset, yaw).astype(np.float32)
+        return self._avatar_obs.copy()
 
     def _observe_avatar_visible(self, physics):
-        return np.float32(self._nearest_visible_coplayer(physics) is not None)
+        return np.float32(self._avatar_seen)
 
     def _observe_prev_reward(self, physics):
         # The reward of the step that led here (0 at the first step), as the paper feeds it.
