@@ -2,9 +2,9 @@
 
 Degrees of freedom: slides along world x, y, z and a hinge about z (yaw), in that order,
 so qpos is (x, y, z, yaw) in the world frame. Ground movement goes through velocity
-actuators: force = kv (v_target - v), capped, which gives the paper's inertia (with no
-input the speed decays as exp(-t / SPEED_TIME_CONSTANT)). Turning sets the yaw rate
-directly; looking only tilts the first-person camera (the LIDAR covers the whole sphere).
+actuators: force = kv (v_target - v), its norm capped, which gives the paper's inertia
+(with no input the speed decays as exp(-t / SPEED_TIME_CONSTANT)). Turning sets the yaw
+rate directly; looking only tilts the first-person camera (the LIDAR covers the whole sphere).
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: fl
     and its norm within the cap; below saturation the split changes nothing.
     """
     force = dims.AVATAR_MASS * dims.MAX_DRIVE_ACCEL
-    error = np.hypot(error_x, error_y)
+    error = math.hypot(error_x, error_y)
     if error > 0.0:
         cap_x, cap_y = force * abs(error_x) / error, force * abs(error_y) / error
     else:
@@ -210,7 +210,8 @@ def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
     target_y = dims.MAX_SPEED * (s * forward + c * strafe)
     data.ctrl[handles.ctrl[0]] = target_x
     data.ctrl[handles.ctrl[1]] = target_y
-    limit_drive_force(model, handles, target_x - data.qvel[qvel[0]], target_y - data.qvel[qvel[1]])
+    limit_drive_force(model, handles, target_x - float(data.qvel[qvel[0]]),
+                      target_y - float(data.qvel[qvel[1]]))
     data.qvel[qvel[3]] = dims.MAX_TURN_RATE * action[2]
     pitch = state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * float(action[3])
     state.pitch = min(max(pitch, -dims.MAX_PITCH), dims.MAX_PITCH)

@@ -31,7 +31,10 @@ class GoalCycleEnvironment(composer.Environment):
         if data.warning[_BAD_QACC].number > warnings_before:
             raise control.PhysicsError(f"physics diverged at time {data.time:.3f} s")
         self._hooks.after_step(self._physics_proxy, self._random_state)
-        self._observation_updater.update()
+        # The updater counts physics steps and schedules each observation for the last
+        # one: tick it once per substep; only the final tick reads the observables.
+        for _ in range(self._n_sub_steps):
+            self._observation_updater.update()
         reward = self._task.get_reward(self._physics_proxy)
         discount = self._task.get_discount(self._physics_proxy)
         obs = self._observation_updater.get_observation()

@@ -252,15 +252,23 @@ def test_a_jump_does_not_clear_a_raised_log(env):
     assert min(beyond) > LOG_Y - RAISED_RADIUS - R - 0.6, "some run never reached the log"
 
 
-def test_runtime_placed_log_collides():
-    """Regression: pooled obstacles are moved at run time by writing model.geom_pos;
-    MuJoCo's midphase pruned them with compile-time boxes (model.bvh_aabb, computed
-    while the pools were parked 1 km down) and missed these contacts."""
-    env = _build(_params())
-    assert env.physics.model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
-    stage(env, logs=[lying_log()])
-    path = run_north(env, 90)
-    assert path[:, 1].max() < NEAR_SIDE + 0.05, "walked through a lying log"
+@pytest.mark.parametrize("kind", ["pillar", "log"])
+def test_obstacles_block_wherever_they_are_placed(env, kind):
+    """Regression: pooled obstacles are moved into place at run time (model.geom_pos); a
+    compile-time bounding-volume hierarchy of the world body (MuJoCo's midphase, built
+    while the pools were parked 1 km down) once made contacts depend on where they went.
+    """
+    for x, y in [(-6.0, -4.5), (6.0, 6.5), (-6.5, 5.0), (6.5, -4.0), (0.0, 0.0), (3.0, -1.0)]:
+        if kind == "pillar":
+            scene = dict(pillars=[(x, y, 0.0, 0.6)])
+            stop = y - 0.6 - R
+        else:
+            scene = dict(logs=[(x, y, dims.LOG_RADIUS, 0.0, 1.5, 0.0)])
+            stop = y - dims.LOG_RADIUS - R
+        stage(env, spawns=[(x, y - 2.5, STAND_Z)], **scene)
+        path = run_north(env, 45)
+        assert path[:, 1].max() < stop + 0.05, f"ran through a {kind} at {(x, y)}"
+        assert path[-1, 1] > stop - 0.05, f"stopped short of a {kind} at {(x, y)}"
 
 
 def test_log_yaw_turns_the_log_in_the_collision_model(env):
