@@ -6,9 +6,11 @@ For each task (one co-player, random focal actions, one process pinned to one co
   ours: env.step through dm_env, LIDAR, game rules and the co-player's controller;
   raw:  the same compiled model stepped with mujoco.mj_step for the same substeps plus
         one mj_multiRay of 196 rays from the avatar (all geoms, heightfield included).
-  no co-player: the same task with coplayer="none", for the expert bot's share of the cost.
+  idle co-player: the same co-player avatar driven by a controller that does nothing;
+  no co-player: the same task with coplayer="none".
 Prints medians over repeats, the ratio ours/raw time per step, the steps/s with the bot
-as a share of those without it, and resident memory.
+as a share of those with an idle co-player (what the bot's planning costs) and of those
+with no co-player at all (what a co-player costs), and resident memory.
 """
 
 from __future__ import annotations
@@ -23,9 +25,17 @@ import mujoco
 import numpy as np
 
 from goalcycle_suite import suite
+from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.lidar import NUM_RAYS, local_ray_directions
 
 TASKS = ("five_goals", "complex_five_goals")
+
+
+class IdleCoPlayer(CoPlayer):
+    """Stands still: the cost of a co-player's avatar without any of the bot's thinking."""
+
+    def act(self, snapshot, player):
+        return np.zeros(5)
 
 
 def time_env(env, actions: np.ndarray) -> float:
@@ -69,19 +79,24 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1.0, 1.0, size=(args.steps, 5))
-    print(f"{'task':<22}{'ours steps/s':>14}{'raw steps/s':>14}{'ratio':>8}"
-          f"{'no co-player':>14}{'bot share':>11}")
+    print(f"{'task':<20}{'ours':>8}{'raw':>8}{'ratio':>7}{'idle co-player':>16}"
+          f"{'none':>8}{'bot/idle':>10}{'bot/none':>10}   (steps/s)")
     for task in TASKS:
-        env = suite.load("goalcycle", task, task_kwargs={"random": 1})
-        alone = suite.load("goalcycle", task, task_kwargs={"random": 1, "coplayer": "none"})
-        time_env(env, actions[:200])  # compile and warm up
-        time_env(alone, actions[:200])
-        ours = statistics.median(time_env(env, actions) for _ in range(args.repeats))
-        raw = statistics.median(time_raw(env, args.steps) for _ in range(args.repeats))
-        solo = statistics.median(time_env(alone, actions) for _ in range(args.repeats))
-        print(f"{task:<22}{1 / ours:>14,.0f}{1 / raw:>14,.0f}{ours / raw:>8.2f}"
-              f"{1 / solo:>14,.0f}{solo / ours:>10.0%}")
-    print(f"peak resident memory: {resident_mb():.0f} MB (this process, both environments)")
+        envs = {
+            "bot": suite.load("goalcycle", task, task_kwargs={"random": 1}),
+            "idle": suite.load("goalcycle", task, task_kwargs={
+                "random": 1, "coplayer_controllers": [IdleCoPlayer()]}),
+            "none": suite.load("goalcycle", task, task_kwargs={"random": 1, "coplayer": "none"}),
+        }
+        for env in envs.values():
+            time_env(env, actions[:200])  # compile and warm up
+        t = {name: statistics.median(time_env(env, actions) for _ in range(args.repeats))
+             for name, env in envs.items()}
+        raw = statistics.median(time_raw(envs["bot"], args.steps) for _ in range(args.repeats))
+        print(f"{task:<20}{1 / t['bot']:>8,.0f}{1 / raw:>8,.0f}{t['bot'] / raw:>7.2f}"
+              f"{1 / t['idle']:>16,.0f}{1 / t['none']:>8,.0f}"
+              f"{t['idle'] / t['bot']:>10.0%}{t['none'] / t['bot']:>10.0%}")
+    print(f"peak resident memory: {resident_mb():.0f} MB (this process, all environments)")
 
 
 if __name__ == "__main__":

@@ -233,8 +233,3 @@ class Lidar:
         _assemble(self._geomid, self._dist, self._terrain_dist, self._geom_class, self.geom_rgb,
                   dims.VIEW_DISTANCE, out)
 
-
-def egocentric(offset: np.ndarray, yaw: float) -> np.ndarray:
-    """World-frame offset -> the avatar's frame (x forward, y left, z up)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([c * offset[0] + s * offset[1], -s * offset[0] + c * offset[1], offset[2]])

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import math
+
+import numba
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
@@ -23,6 +26,27 @@ _LOG_REACTION = dims.LOG_RADIUS + dims.AVATAR_RADIUS + 1.2  # metres from a log'
 _STUCK_WINDOW = 45       # steps (1.5 s) without progress counts as stuck
 _STUCK_PROGRESS = 0.75   # metres of distance-to-go that count as progress
 _UNSTICK_STEPS = 12
+
+
+@numba.njit(cache=True)
+def _log_posture(x, y, hx, hy, logs):
+    """The posture for the logs around (x, y) when heading along (hx, hy); see Navigator."""
+    jump = False
+    for i in range(logs.shape[0]):
+        c, s = math.cos(logs[i, 3]), math.sin(logs[i, 3])
+        rx, ry = x - logs[i, 0], y - logs[i, 1]
+        along = abs(rx * c + ry * s)
+        across = -rx * s + ry * c
+        if along >= logs[i, 4] + dims.AVATAR_RADIUS:
+            continue
+        if logs[i, 5] == 1.0:
+            if abs(across) < _LOG_REACTION + dims.RAISED_LOG_RADIUS:
+                return -1.0  # a raised log close by: crouch, whichever way we head
+        elif abs(across) < _LOG_REACTION - 0.4:
+            # Jump only when heading at the log, not when walking alongside or away.
+            towards = -(hx * -s + hy * c) * (1.0 if across > 0 else -1.0)
+            jump = jump or towards > 0.2
+    return 1.0 if jump else 0.0
 
 
 class Navigator:
@@ -43,21 +67,8 @@ class Navigator:
         """+1 to jump a lying log ahead, -1 to crouch under a raised one, else 0."""
         if len(self._logs) == 0:
             return 0.0
-        logs = self._logs
-        rel = position[:2] - logs[:, :2]
-        c, s = np.cos(logs[:, 3]), np.sin(logs[:, 3])
-        along = rel[:, 0] * c + rel[:, 1] * s
-        across = -rel[:, 0] * s + rel[:, 1] * c
-        near = (np.abs(across) < _LOG_REACTION) & (np.abs(along) < logs[:, 4] + dims.AVATAR_RADIUS)
-        raised = logs[:, 5] == 1
-        if np.any(raised & (np.abs(across) < _LOG_REACTION + dims.RAISED_LOG_RADIUS)
-                  & (np.abs(along) < logs[:, 4] + dims.AVATAR_RADIUS)):
-            return -1.0
-        if not near.any():
-            return 0.0
-        # Jump only when heading at the log, not when walking alongside or away from it.
-        towards = -(heading[0] * -s + heading[1] * c) * np.sign(across)
-        return 1.0 if np.any(near & ~raised & (towards > 0.2) & (np.abs(across) < _LOG_REACTION - 0.4)) else 0.0
+        return _log_posture(float(position[0]), float(position[1]), float(heading[0]),
+                            float(heading[1]), self._logs)
 
     def act(self, snapshot: Snapshot, player: int, target: int) -> np.ndarray:
         me = snapshot.players[player]

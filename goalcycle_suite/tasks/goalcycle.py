@@ -18,10 +18,10 @@ from goalcycle_suite.avatar import (
     set_visible)
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
-from goalcycle_suite.lidar import Lidar, egocentric
+from goalcycle_suite.lidar import Lidar
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.snapshot import PlayerSnapshot, Snapshot, read_only
-from goalcycle_suite.tasks import dropout, game
+from goalcycle_suite.tasks import dropout, game, geometry
 
 ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
 
@@ -164,6 +164,7 @@ class GoalCycleTask(composer.Task):
         self._game_states = [game.PlayerGameState() for _ in self._avatars]
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
+        self._containing = np.full(self.num_players, -1)  # the next step's buffer
         self._step_count = 0
         self._focal_reward = 0.0
         self._goal_xyz = layout.goal_positions
@@ -214,9 +215,8 @@ class GoalCycleTask(composer.Task):
 
     def _score_goal_entries(self, positions: np.ndarray) -> float:
         """Rewards every player whose centre crossed into a goal this step."""
-        offsets = positions[:, None, :] - self._goal_xyz[None, :, :]
-        inside = np.einsum("pgk,pgk->pg", offsets, offsets) < self._goal_r2
-        current = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        current = self._containing
+        geometry.goals_containing(positions, self._goal_xyz, self._goal_r2, current)
         focal_reward = 0.0
         for p in np.flatnonzero((current >= 0) & (current != self._inside)):
             reward, self._game_states[p] = game.enter_goal(
@@ -224,7 +224,7 @@ class GoalCycleTask(composer.Task):
             self._scores[p] += reward
             if p == 0:
                 focal_reward = reward
-        self._inside = current
+        self._inside, self._containing = current, self._inside
         return focal_reward
 
     def _set_coplayers_visible(self, model, visible: bool) -> None:
@@ -249,13 +249,12 @@ class GoalCycleTask(composer.Task):
 
     def _update_avatar_sensor(self, data) -> None:
         """The AVATAR sensor, read once per step by both of its observables."""
-        self._avatar_obs = np.zeros(3, dtype=np.float32)
         self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
         if self._avatar_seen:
-            positions = data.qpos[self._xyz_adr]
-            offsets = positions[1:] - positions[0]
-            nearest = offsets[int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))]
-            self._avatar_obs[:] = egocentric(nearest, data.qpos[self._yaw_adr[0]])
+            geometry.nearest_egocentric(data.qpos[self._xyz_adr], data.qpos[self._yaw_adr[0]],
+                                        self._avatar_obs)
+        else:
+            self._avatar_obs[:] = 0.0
 
     def _observe_avatar(self, physics):
         return self._avatar_obs.copy()
