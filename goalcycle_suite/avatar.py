@@ -101,13 +101,16 @@ def set_radius(model, handles: AvatarHandles, radius: float) -> None:
     model.geom_aabb[g] = (0, 0, 0, radius, radius, radius)
 
 
-def set_visible(model, handles: AvatarHandles, visible: bool) -> None:
-    """A hidden avatar is seen by no sensor and touches no player, but stands on the world."""
+def set_visible(model, handles: AvatarHandles, visible: bool, collides: bool = True) -> None:
+    """A hidden avatar is seen by no sensor and touches no player, but stands on the world.
+
+    `collides=False` (a kinematically replayed avatar) touches nothing at all.
+    """
     g = handles.geom_id
     model.geom_group[g] = GROUP_SENSED if visible else GROUP_HIDDEN
     model.geom_group[handles.nose_id] = GROUP_UNSENSED if visible else GROUP_HIDDEN
-    model.geom_contype[g] = AVATAR_BITS if visible else 0
-    model.geom_conaffinity[g] = (WORLD_BITS | AVATAR_BITS) if visible else WORLD_BITS
+    model.geom_contype[g] = AVATAR_BITS if visible and collides else 0
+    model.geom_conaffinity[g] = ((WORLD_BITS | AVATAR_BITS) if visible else WORLD_BITS) if collides else 0
 
 
 def is_grounded(data, geom_id: int) -> bool:

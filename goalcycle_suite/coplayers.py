@@ -16,7 +16,13 @@ from goalcycle_suite.snapshot import Snapshot
 
 
 class CoPlayer(abc.ABC):
-    """A controller for one avatar (`player` indexes `Snapshot.players`)."""
+    """A controller for one avatar (`player` indexes `Snapshot.players`).
+
+    A `kinematic` co-player (a replayed recording) is not simulated: every step the task
+    puts its avatar at `pose(snapshot, player)`, and the avatar collides with nothing.
+    """
+
+    kinematic = False
 
     def initialize_episode(self, snapshot: Snapshot, player: int,
                            random_state: np.random.RandomState) -> None:
@@ -25,6 +31,10 @@ class CoPlayer(abc.ABC):
     @abc.abstractmethod
     def act(self, snapshot: Snapshot, player: int) -> np.ndarray:
         """Returns an action of shape (5,) in [-1, 1]."""
+
+    def pose(self, snapshot: Snapshot, player: int) -> tuple[np.ndarray, float]:
+        """Kinematic co-players: the avatar's (position (3,), yaw) at `snapshot.step`."""
+        raise TypeError(f"{type(self).__name__} is not kinematic")
 
 
 def steer_towards(position: np.ndarray, yaw: float, target: np.ndarray,

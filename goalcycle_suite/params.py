@@ -10,7 +10,7 @@ import dataclasses
 import math
 from typing import Any, Mapping
 
-COPLAYERS = ("bot", "none")
+COPLAYERS = ("bot", "none", "replay")
 DROPOUT_SCHEMES = ("no", "full", "half", "probabilistic")
 
 # Closed ranges of the numeric fields: (low, high). The paper's appendix bounds.
@@ -43,13 +43,16 @@ class TaskParams:
       uniform_topology: rejection-sample layouts so that every crossing count possible
         for n goals is equally likely (the paper's training default).
       episode_length: control steps per episode (the paper: 1800).
-      coplayer: "bot" (the expert bot) or "none".
+      coplayer: "bot" (the expert bot), "none", or "replay" (a recorded player replayed
+        kinematically without collisions, the paper's human-proxy co-player).
       num_coplayers: how many co-player avatars (ignored when coplayer is "none").
       bot_speed: the expert bot's speed on the paper's scale; 14 is the avatar's full
         speed, and a value s drives at s/14 of it (the paper's ADR range is 7 to 14).
       bot_noise: probability per step that the bot takes a random action.
       dropout: "no", "full", "half" or "probabilistic" expert dropout.
       dropout_probability: per-step flip probability of the "probabilistic" scheme.
+      replay_path: the MCAP recording a "replay" co-player plays back (the world is
+        rebuilt from it); replay_player: which recorded player it replays.
     """
 
     world_size: float = 32.0
@@ -66,6 +69,8 @@ class TaskParams:
     bot_noise: float = 0.0
     dropout: str = "no"
     dropout_probability: float = 20.0 / 1800.0
+    replay_path: str | None = None
+    replay_player: int = 0
 
     def __post_init__(self) -> None:
         for name, (low, high) in _RANGES.items():
@@ -90,6 +95,11 @@ class TaskParams:
         if self.dropout not in DROPOUT_SCHEMES:
             raise ValueError(
                 f"TaskParams.dropout={self.dropout!r} is not one of {DROPOUT_SCHEMES}")
+        if self.coplayer == "replay" and not self.replay_path:
+            raise ValueError("TaskParams.replay_path must name a recording when coplayer='replay'")
+        if isinstance(self.replay_player, bool) or not isinstance(self.replay_player, int) \
+                or self.replay_player < 0:
+            raise ValueError(f"TaskParams.replay_player={self.replay_player!r} must be an integer >= 0")
         if not isinstance(self.uniform_topology, bool):
             raise ValueError(
                 f"TaskParams.uniform_topology={self.uniform_topology!r} must be True or False")
@@ -110,6 +120,11 @@ class TaskParams:
 
     def replace(self, **changes: Any) -> "TaskParams":
         return dataclasses.replace(self, **changes)
+
+    # The fields that make the world and the game: a replay must match them.
+    WORLD_AND_GAME_FIELDS = ("world_size", "horizontal_obstacle_density",
+                             "vertical_obstacle_density", "terrain_amplitude",
+                             "terrain_frequency", "num_goals", "uniform_topology")
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

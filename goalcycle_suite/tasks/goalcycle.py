@@ -38,11 +38,31 @@ def validate_action(action) -> np.ndarray:
     return np.clip(array, -1.0, 1.0)
 
 
-def default_coplayers(params: TaskParams) -> list[CoPlayer]:
+def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
     if not params.has_coplayers:
         return []
+    if params.coplayer == "replay":
+        from goalcycle_suite.bots.replay import ReplayCoPlayer
+        return [ReplayCoPlayer(trajectory, player=params.replay_player)]
     return [ExpertBot(speed=params.bot_speed, noise=params.bot_noise)
             for _ in range(params.num_coplayers)]
+
+
+def load_replay(params: TaskParams):
+    """The recording a "replay" task plays back, checked against the task's world and game."""
+    from goalcycle_suite.recording import read_trajectory
+    trajectory = read_trajectory(params.replay_path)
+    mismatched = [f"{name}: task {getattr(params, name)!r}, recording {getattr(trajectory.params, name)!r}"
+                  for name in TaskParams.WORLD_AND_GAME_FIELDS
+                  if getattr(params, name) != getattr(trajectory.params, name)]
+    if mismatched:
+        raise ValueError(f"recording {params.replay_path} was made in another world or game: "
+                         + "; ".join(mismatched))
+    players = trajectory.positions.shape[1]
+    if not 0 <= params.replay_player < players:
+        raise ValueError(f"replay_player={params.replay_player} is outside the recording's "
+                         f"players [0, {players - 1}]")
+    return trajectory
 
 
 class GoalCycleTask(composer.Task):
@@ -54,7 +74,9 @@ class GoalCycleTask(composer.Task):
 
     def __init__(self, params: TaskParams, coplayers: Sequence[CoPlayer] | None = None):
         self._params = params
-        self._coplayers = list(default_coplayers(params) if coplayers is None else coplayers)
+        trajectory = load_replay(params) if params.coplayer == "replay" else None
+        self._coplayers = list(default_coplayers(params, trajectory) if coplayers is None
+                               else coplayers)
         self._arena = GoalCycleArena(params)
         self._avatars = [Avatar(name="focal", rgba=FOCAL_RGBA)]
         self._avatars += [Avatar(name=f"coplayer_{i}", rgba=COPLAYER_RGBA)
@@ -65,6 +87,10 @@ class GoalCycleTask(composer.Task):
                            physics_timestep=dims.PHYSICS_TIMESTEP)
         self._layout: WorldLayout | None = None
         self._fixed_layout: WorldLayout | None = None
+        self.episode_seed: tuple[int, ...] | None = None
+        if trajectory is not None:  # the recorded world, rebuilt from its seed
+            self._fixed_layout = sample_layout(
+                params, np.random.default_rng(list(trajectory.episode_seed)), self.num_players)
         self._lidar_buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
                                       dtype=np.float32)
         self._task_observables = {
@@ -130,6 +156,7 @@ class GoalCycleTask(composer.Task):
         self._xyz_adr = np.stack([h.qpos[:3] for h in self._handles])
         self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
         self._states = [AvatarState() for _ in self._avatars]
+        self._kinematic: list[int] = []
         self._avatar_obs = np.zeros(3, dtype=np.float32)
         self._avatar_seen = False
 
@@ -146,6 +173,8 @@ class GoalCycleTask(composer.Task):
 
     def initialize_episode(self, physics, random_state):
         seed = random_state.randint(0, 2**31 - 1, size=4)
+        # sample_layout(params, default_rng(list(episode_seed)), players) rebuilds this world.
+        self.episode_seed = tuple(int(x) for x in seed)
         rng = np.random.default_rng(seed)
         layout = self._fixed_layout or sample_layout(self._params, rng, self.num_players)
         self._layout = layout
@@ -178,6 +207,9 @@ class GoalCycleTask(composer.Task):
         snapshot = self.snapshot(physics)
         for i, controller in enumerate(self._coplayers, start=1):
             controller.initialize_episode(snapshot, i, random_state)
+        self._kinematic = [i for i, c in enumerate(self._coplayers, start=1) if c.kinematic]
+        if self._kinematic:
+            self._place_kinematic(physics)
 
     def before_step(self, physics, action, random_state):
         action = validate_action(action)
@@ -185,14 +217,17 @@ class GoalCycleTask(composer.Task):
         actions = [action]
         if self._coplayers:
             snapshot = self.snapshot(physics)
-            actions += [validate_action(c.act(snapshot, i))
+            actions += [None if c.kinematic else validate_action(c.act(snapshot, i))
                         for i, c in enumerate(self._coplayers, start=1)]
         for h, state, a in zip(self._handles, self._states, actions):
-            apply_action(model, data, h, state, a)
+            if a is not None:
+                apply_action(model, data, h, state, a)
 
     def after_step(self, physics, random_state):
         model, data = physics.model.ptr, physics.data.ptr
         self._step_count += 1
+        if self._kinematic:
+            self._place_kinematic(physics)
         # Geom poses for the sensors: mj_step leaves them one substep behind qpos.
         mujoco.mj_kinematics(model, data)
         self._focal_reward = self._score_goal_entries(data.qpos[self._xyz_adr])
@@ -227,10 +262,22 @@ class GoalCycleTask(composer.Task):
         self._inside, self._containing = current, self._inside
         return focal_reward
 
+    def _place_kinematic(self, physics) -> None:
+        """Puts replayed avatars where their recording says they are at this step."""
+        data = physics.data.ptr
+        snapshot = self.snapshot(physics)
+        for i in self._kinematic:
+            position, yaw = self._coplayers[i - 1].pose(snapshot, i)
+            h = self._handles[i]
+            data.qpos[h.qpos[:3]] = position
+            data.qpos[h.qpos[3]] = yaw
+            data.qvel[h.qvel] = 0.0
+            data.ctrl[h.ctrl] = 0.0
+
     def _set_coplayers_visible(self, model, visible: bool) -> None:
-        for h, state in zip(self._handles[1:], self._states[1:]):
+        for i, (h, state) in enumerate(zip(self._handles[1:], self._states[1:])):
             state.visible = visible
-            set_visible(model, h, visible)
+            set_visible(model, h, visible, collides=not self._coplayers[i].kinematic)
 
     # ---- observations -----------------------------------------------------------------
 
