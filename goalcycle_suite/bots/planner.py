@@ -66,22 +66,43 @@ def _dijkstra(cell_cost, sources, neighbours, step_lengths):
 
 
 @numba.njit(cache=True)
-def _descend(dist, row, col, steps, neighbours):
-    """Follows the field downhill from (row, col) for `steps` cells; returns the cell."""
+def _clear_line(clear, r0, c0, r1, c1):
+    """True when every cell the segment between two cell centres passes is clear."""
+    n = 2 * max(abs(r1 - r0), abs(c1 - c0)) + 1
+    for k in range(n + 1):
+        t = k / n
+        r = int(r0 + (r1 - r0) * t + 0.5)
+        c = int(c0 + (c1 - c0) * t + 0.5)
+        if not clear[r, c]:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _descend(dist, clear, row, col, min_steps, max_steps, neighbours):
+    """Follows the field downhill from (row, col); returns the farthest cell of the first
+    `max_steps` that a straight line reaches over clear cells (at least `min_steps` down),
+    which straightens the grid's 45-degree zigzags into direct lines."""
     rows, cols = dist.shape
-    for _ in range(steps):
+    start_r, start_c = row, col
+    best_r, best_c = row, col
+    for step in range(max_steps):
         best = dist[row, col]
-        best_r, best_c = row, col
+        next_r, next_c = row, col
         for k in range(neighbours.shape[0]):
             rr = row + neighbours[k, 0]
             cc = col + neighbours[k, 1]
             if 0 <= rr < rows and 0 <= cc < cols and dist[rr, cc] < best:
                 best = dist[rr, cc]
-                best_r, best_c = rr, cc
-        if best_r == row and best_c == col:
+                next_r, next_c = rr, cc
+        if best == dist[row, col]:
             break
-        row, col = best_r, best_c
-    return row, col
+        row, col = next_r, next_c
+        if step < min_steps or _clear_line(clear, start_r, start_c, row, col):
+            best_r, best_c = row, col
+        else:
+            break
+    return best_r, best_c
 
 
 class GoalPlanner:
@@ -112,17 +133,35 @@ class GoalPlanner:
         radius = layout.goal_radius
         # The avoided zone is wider than the sphere: inertia carries the avatar off its path.
         inside = [np.hypot(xs - g[0], ys - g[1]) < radius + dims.AVATAR_RADIUS + 0.75 for g in goals]
-        self.fields = []
-        for target in range(len(goals)):
-            cost = base.copy()
-            for other in range(len(goals)):
-                if other != target:
-                    cost[inside[other] & np.isfinite(cost)] += _OTHER_GOAL_COST
-            core = np.hypot(xs - goals[target, 0], ys - goals[target, 1]) < radius - 0.5
+        self._base = base
+        self._xs, self._ys = xs, ys
+        self._goals = goals
+        self._radius = radius
+        self._inside = inside
+        self._fields: dict[tuple[int, int | None], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _field(self, target: int, exempt: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, clear cells) to `target`; every other goal but `exempt` is avoided.
+
+        `exempt` is the goal the avatar is in or just left: re-entering it costs nothing
+        in the game, so paths may cross it. Fields are built on first use and kept.
+        """
+        key = (target, exempt)
+        if key not in self._fields:
+            cost = self._base.copy()
+            avoided = np.zeros_like(self.walls)
+            for other, zone in enumerate(self._inside):
+                if other not in (target, exempt):
+                    avoided |= zone
+            cost[avoided & np.isfinite(cost)] += _OTHER_GOAL_COST
+            goal = self._goals[target]
+            core = np.hypot(self._xs - goal[0], self._ys - goal[1]) < self._radius - 0.5
             sources = np.argwhere(core & np.isfinite(cost))
             if len(sources) == 0:  # a goal hemmed in by pillars: aim at its centre cell
-                sources = np.array([self.cell_of(goals[target, :2])])
-            self.fields.append(_dijkstra(cost, sources.astype(np.int64), _NEIGHBOURS, _STEP_LENGTHS))
+                sources = np.array([self.cell_of(goal[:2])])
+            field = _dijkstra(cost, sources.astype(np.int64), _NEIGHBOURS, _STEP_LENGTHS)
+            self._fields[key] = (field, np.isfinite(cost) & ~self.near_log & ~avoided)
+        return self._fields[key]
 
     def cell_of(self, xy) -> tuple[int, int]:
         # Plain arithmetic: this runs every step, where numpy's per-call cost dominates.
@@ -134,12 +173,14 @@ class GoalPlanner:
     def centre_of(self, row: int, col: int) -> np.ndarray:
         return np.array([self.origin + self.cell * (col + 0.5), self.origin + self.cell * (row + 0.5)])
 
-    def distance_to_go(self, target: int, xy) -> float:
-        return float(self.fields[target][self.cell_of(xy)])
+    def distance_to_go(self, target: int, xy, exempt: int | None = None) -> float:
+        return float(self._field(target, exempt)[0][self.cell_of(xy)])
 
-    def waypoint(self, target: int, xy, lookahead: int = 4) -> np.ndarray | None:
-        """A point `lookahead` cells down the target's field; None when it is unreachable."""
-        field = self.fields[target]
+    def waypoint(self, target: int, xy, exempt: int | None = None, lookahead: int = 4,
+                 reach: int = 16) -> np.ndarray | None:
+        """A point `lookahead` to `reach` cells down the target's field, as far as a straight
+        line stays clear; None when the target is unreachable from here."""
+        field, clear = self._field(target, exempt)
         row, col = self.cell_of(xy)
         if not np.isfinite(field[row, col]):
             # Pushed into a grown wall: start from the best reachable neighbour.
@@ -150,5 +191,5 @@ class GoalPlanner:
                     best, row, col = field[r, c], r, c
             if not np.isfinite(best):
                 return None
-        row, col = _descend(field, row, col, lookahead, _NEIGHBOURS)
+        row, col = _descend(field, clear, row, col, lookahead, reach, _NEIGHBOURS)
         return self.centre_of(row, col)
