@@ -63,13 +63,6 @@ class Navigator:
         self._unstick_until = -1
         self._unstick_action = np.zeros(5)
 
-    def _posture(self, position: np.ndarray, heading: np.ndarray) -> float:
-        """+1 to jump a lying log ahead, -1 to crouch under a raised one, else 0."""
-        if len(self._logs) == 0:
-            return 0.0
-        return _log_posture(float(position[0]), float(position[1]), float(heading[0]),
-                            float(heading[1]), self._logs)
-
     def act(self, snapshot: Snapshot, player: int, target: int) -> np.ndarray:
         me = snapshot.players[player]
         step = snapshot.step
@@ -92,10 +85,11 @@ class Navigator:
         if waypoint is None or distance < 1.0:
             waypoint = snapshot.goal_positions[target, :2]
         action = steer_towards(me.position, me.yaw, waypoint, self._speed_fraction)
-        move = waypoint - me.position[:2]
-        norm = float(np.hypot(*move))
-        heading = move / norm if norm > 1e-6 else np.array([np.cos(me.yaw), np.sin(me.yaw)])
-        action[4] = self._posture(me.position, heading)
+        if len(self._logs):
+            dx, dy = float(waypoint[0] - me.position[0]), float(waypoint[1] - me.position[1])
+            norm = math.hypot(dx, dy)
+            hx, hy = (dx / norm, dy / norm) if norm > 1e-6 else (math.cos(me.yaw), math.sin(me.yaw))
+            action[4] = _log_posture(float(me.position[0]), float(me.position[1]), hx, hy, self._logs)
         return action
 
 

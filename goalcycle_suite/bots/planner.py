@@ -10,6 +10,7 @@ then follows the field downhill a few cells ahead, which costs microseconds.
 from __future__ import annotations
 
 import heapq
+import math
 
 import numba
 import numpy as np
@@ -182,14 +183,14 @@ class GoalPlanner:
         line stays clear; None when the target is unreachable from here."""
         field, clear = self._field(target, exempt)
         row, col = self.cell_of(xy)
-        if not np.isfinite(field[row, col]):
+        if not math.isfinite(field[row, col]):
             # Pushed into a grown wall: start from the best reachable neighbour.
             best, start = np.inf, (row, col)
             for dr, dc in _NEIGHBOURS:
                 r, c = start[0] + dr, start[1] + dc
                 if 0 <= r < self.size and 0 <= c < self.size and field[r, c] < best:
                     best, row, col = field[r, c], r, c
-            if not np.isfinite(best):
+            if not math.isfinite(best):
                 return None
         row, col = _descend(field, clear, row, col, lookahead, reach, _NEIGHBOURS)
         return self.centre_of(row, col)

@@ -1,0 +1,12 @@
+"""MCAP recordings of GoalCycle3D episodes, with Foxglove's standard schemas.
+
+`RecordingEnvironment(env, "runs/ep_{episode:04d}.mcap")` records every episode of a
+suite environment to its own file; `read_trajectory(path)` reads one back as arrays;
+`goalcycle_suite.bots.replay.ReplayCoPlayer` replays a recorded player. Topics and
+metadata are described in `goalcycle_suite.recording.schemas`.
+"""
+
+from goalcycle_suite.recording.reader import RecordingError, Trajectory, read_trajectory
+from goalcycle_suite.recording.recorder import RecordingEnvironment
+
+__all__ = ["RecordingEnvironment", "RecordingError", "Trajectory", "read_trajectory"]

@@ -1,0 +1,351 @@
+"""`RecordingEnvironment`: writes one MCAP file per episode of any suite environment.
+
+    from goalcycle_suite import suite
+    from goalcycle_suite.recording import RecordingEnvironment
+
+    with RecordingEnvironment(suite.load("goalcycle", "five_goals"),
+                              "runs/ep_{episode:04d}.mcap") as env:
+        timestep = env.reset()
+        while not timestep.last():
+            timestep = env.step(action)
+
+Everything but `reset`, `step` and `close` is the wrapped environment's (specs, `task`,
+`physics`). A file is finished when its episode ends, when the environment is reset or
+closed, when the with-block exits (also on an exception), and, as a safety net, when the
+wrapper is garbage-collected or the interpreter exits. While an episode runs, a chunk is
+written out every `flush_every` steps, so a file cut short by a crash is readable up to
+its last complete chunk (`read_trajectory(path, allow_truncated=True)`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import weakref
+from importlib import metadata as importlib_metadata
+from typing import Mapping
+
+import dm_env
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.recording import schemas
+from goalcycle_suite.recording.scene import StepEncoder, time_ns, world_update
+from goalcycle_suite.tasks import geometry
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+# Chunks are finished every `flush_every` steps; this cap only bounds a chunk's memory.
+_CHUNK_SIZE_CAP = 4 * 1024 * 1024
+
+
+def package_version() -> str:
+    try:
+        return importlib_metadata.version("goalcycle-suite")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _json(value) -> str:
+    return json.dumps(value, separators=(",", ":"))
+
+
+def _layout_record(layout) -> dict:
+    """The numbers of a world, for readers that do not rebuild it from its seed."""
+    return {
+        "pillars": np.asarray(layout.pillars).tolist(),
+        "logs": np.asarray(layout.logs).tolist(),
+        "goal_color_ids": np.asarray(layout.goal_color_ids).tolist(),
+        "spawn_positions": np.asarray(layout.spawn_positions).tolist(),
+        "spawn_yaws": np.asarray(layout.spawn_yaws).tolist(),
+        "terrain_flat": bool(layout.terrain.flat),
+        "terrain_cell": float(layout.terrain.cell),
+    }
+
+
+class _EpisodeFile:
+    """One episode's MCAP file: its writer, channels and per-step encoder."""
+
+    def __init__(self, path: str, episode: int, task, physics, source: str,
+                 extra_metadata: Mapping[str, str], compression: str, flush_every: int):
+        directory = os.path.dirname(path)
+        if directory:
+            os.makedirs(directory, exist_ok=True)
+        self.path = path
+        self._stream = open(path, "wb")
+        try:
+            self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE_CAP,
+                                  compression=_COMPRESSION[compression],
+                                  enable_crcs=True, enable_data_crcs=True)
+            self._writer.start(profile=schemas.PROFILE,
+                               library=f"goalcycle_suite/{package_version()}")
+            self._channels = self._register_channels()
+        except BaseException:
+            self._stream.close()
+            raise
+        self._flush_every = flush_every
+        self.steps = 0
+        self.closed = False
+        snapshot = task.snapshot(physics)
+        self.num_players = len(snapshot.players)
+        self._encoder = StepEncoder(self.num_players)
+        self._goals = np.ascontiguousarray(snapshot.goal_positions, dtype=float)
+        self._goal_r2 = float(snapshot.goal_radius) ** 2
+        self._inside = np.full(self.num_players, -1, dtype=np.int64)
+        self._containing = np.full(self.num_players, -1, dtype=np.int64)
+        self._scores = np.zeros(self.num_players)
+        self._write_episode_metadata(episode, task, snapshot, source, extra_metadata)
+
+    def _register_channels(self) -> dict[str, int]:
+        channels = {}
+        schema_ids = {}
+        for topic, message_class in schemas.PROTOBUF_TOPICS.items():
+            name = message_class.DESCRIPTOR.full_name
+            if name not in schema_ids:
+                schema_ids[name] = self._writer.register_schema(
+                    name=name, encoding="protobuf",
+                    data=schemas.file_descriptor_set(message_class))
+            channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=schema_ids[name])
+        step_schema = self._writer.register_schema(
+            name=schemas.STEP_SCHEMA["title"], encoding="jsonschema",
+            data=schemas.step_schema_bytes())
+        channels[schemas.TOPIC_STEP] = self._writer.register_channel(
+            topic=schemas.TOPIC_STEP, message_encoding="json", schema_id=step_schema)
+        return channels
+
+    def _write_episode_metadata(self, episode, task, snapshot, source, extra) -> None:
+        layout = snapshot.layout if snapshot.layout is not None else task.layout
+        params = task.params
+        seed = getattr(task, "episode_seed", None)
+        record = {
+            "format": schemas.FORMAT,
+            "format_version": str(schemas.FORMAT_VERSION),
+            "package_version": package_version(),
+            "source": str(source),
+            "episode": str(episode),
+            "episode_seed": _json(None if seed is None else [int(s) for s in seed]),
+            "params": _json(dataclasses.asdict(params)),
+            "num_players": str(self.num_players),
+            "player_roles": _json(["focal"] + ["coplayer"] * (self.num_players - 1)),
+            "orders": _json([list(o) for o in snapshot.orders]),
+            "crossings": str(int(snapshot.crossings)),
+            "world_size": repr(float(snapshot.world_size)),
+            "goal_positions": _json(np.asarray(snapshot.goal_positions).tolist()),
+            "goal_colors": _json(np.asarray(snapshot.goal_colors).tolist()),
+            "goal_radius": repr(float(snapshot.goal_radius)),
+            "control_timestep": repr(float(dims.CONTROL_TIMESTEP)),
+            "layout": _json(_layout_record(layout)) if layout is not None else "null",
+        }
+        for key, value in extra.items():
+            if key in record:
+                raise ValueError(f"metadata key {key!r} is reserved by the recorder")
+            record[str(key)] = str(value)
+        self._writer.add_metadata(schemas.METADATA_EPISODE, record)
+        if layout is not None:
+            self._writer.add_message(self._channels[schemas.TOPIC_WORLD], 0,
+                                     world_update(layout), 0)
+
+    def write_step(self, snapshot, lidar, action, reward) -> None:
+        players = snapshot.players
+        positions = np.array([p.position for p in players])
+        yaws = [p.yaw for p in players]
+        scores = [p.score for p in players]
+        visible = [p.visible for p in players]
+        crouched = [bool(p.crouched) for p in players]
+        geometry.goals_containing(positions, self._goals, self._goal_r2, self._containing)
+        entered = [int(g) if g >= 0 and g != was else None
+                   for g, was in zip(self._containing, self._inside)]
+        self._inside, self._containing = self._containing, self._inside
+        step = snapshot.step
+        rewards = [s - old for s, old in zip(scores, self._scores)]
+        self._scores[:] = scores
+        lidar = np.ascontiguousarray(lidar, dtype=np.float32).reshape(-1, dims.LIDAR_CHANNELS)
+        scene, tf, cloud = self._encoder.encode(step, positions, yaws, scores, visible,
+                                                crouched, lidar)
+        record = {
+            "step": step,
+            "time": step * dims.CONTROL_TIMESTEP,
+            "reward": float(reward),
+            "rewards": rewards,
+            "scores": scores,
+            "action": None if action is None else np.asarray(action, dtype=float).tolist(),
+            "visible": visible,
+            "crouched": crouched,
+            "last_goal": [p.last_goal for p in players],
+            "goal_entered": entered[0],
+            "goals_entered": entered,
+        }
+        t = time_ns(step)
+        add, channels = self._writer.add_message, self._channels
+        add(channels[schemas.TOPIC_TF], t, tf, t)
+        add(channels[schemas.TOPIC_SCENE], t, scene, t)
+        add(channels[schemas.TOPIC_LIDAR], t, cloud, t)
+        add(channels[schemas.TOPIC_STEP], t, json.dumps(record).encode(), t)
+        self.steps += 1
+        if self.steps == 1 or self.steps % self._flush_every == 0:
+            self._writer.flush()  # finishes the chunk and writes it out
+
+    def close(self, reason: str, complete: bool) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._writer.add_metadata(schemas.METADATA_END, {
+                "steps": str(max(self.steps - 1, 0)),
+                "complete": "true" if complete else "false",
+                "reason": reason,
+                "final_scores": _json(self._scores.tolist()),
+            })
+            self._writer.finish()
+        finally:
+            self._stream.close()
+
+
+class _Sink:
+    """Holds the open episode file, so a finaliser can close it without the wrapper."""
+
+    def __init__(self):
+        self.file: _EpisodeFile | None = None
+
+    def close(self, reason: str, complete: bool = False) -> None:
+        file, self.file = self.file, None
+        if file is not None:
+            file.close(reason, complete)
+
+
+class RecordingEnvironment(dm_env.Environment):
+    """Wraps a suite environment and records each episode to its own MCAP file.
+
+    Args:
+      env: a suite environment (`suite.load(...)`): it must expose `task` (a
+        GoalCycleTask) and `physics`.
+      path_template: file path with an `{episode}` field, e.g.
+        "runs/ep_{episode:04d}.mcap"; parent folders are created.
+      source: free-form label stored in the metadata ("synthetic", "human", a policy).
+      metadata: further str -> str pairs for the episode metadata record.
+      compression: "zstd" (default), "lz4" or "none".
+      flush_every: steps per MCAP chunk; a crash loses at most this many steps.
+      first_episode: index of the first episode's file.
+    """
+
+    def __init__(self, env, path_template: str, *, source: str = "synthetic",
+                 metadata: Mapping[str, str] | None = None, compression: str = "zstd",
+                 flush_every: int = 60, first_episode: int = 0):
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression={compression!r} is not one of {sorted(_COMPRESSION)}")
+        if int(flush_every) < 1:
+            raise ValueError(f"flush_every={flush_every!r} must be a positive number of steps")
+        try:
+            first, second = (str(path_template).format(episode=k) for k in (0, 1))
+        except (KeyError, IndexError, ValueError) as error:
+            raise ValueError(f"path_template {path_template!r} must be a format string whose "
+                             f"only field is {{episode}}: {error}") from None
+        if first == second:
+            raise ValueError(f"path_template {path_template!r} has no {{episode}} field, so "
+                             "every episode would overwrite the same file")
+        self._env = env
+        self._template = str(path_template)
+        self._source = source
+        self._metadata = dict(metadata or {})
+        self._compression = compression
+        self._flush_every = int(flush_every)
+        self._next_episode = int(first_episode)
+        self._sink = _Sink()
+        self._finalizer = weakref.finalize(self, self._sink.close, "finalizer")
+        self._paths: list[str] = []
+        self._needs_reset = True
+
+    # ---- what the wrapper adds --------------------------------------------------------
+
+    @property
+    def environment(self):
+        """The wrapped environment."""
+        return self._env
+
+    @property
+    def path(self) -> str | None:
+        """The file of the episode being recorded (None between episodes)."""
+        return None if self._sink.file is None else self._sink.file.path
+
+    @property
+    def paths(self) -> tuple[str, ...]:
+        """Every file this wrapper has started, in order."""
+        return tuple(self._paths)
+
+    # ---- dm_env.Environment -----------------------------------------------------------
+
+    def reset(self) -> dm_env.TimeStep:
+        self._sink.close("reset")
+        timestep = self._env.reset()
+        self._start_episode(timestep)
+        return timestep
+
+    def step(self, action) -> dm_env.TimeStep:
+        if self._needs_reset:
+            return self.reset()
+        timestep = self._env.step(action)
+        if timestep.first():  # the wrapped environment began a new episode itself
+            self._sink.close("reset")
+            self._start_episode(timestep)
+            return timestep
+        self._record(timestep, action)
+        if timestep.last():
+            self._sink.close("episode end", complete=True)
+            self._needs_reset = True
+        return timestep
+
+    def close(self) -> None:
+        try:
+            self._sink.close("close")
+        finally:
+            self._env.close()
+
+    def __exit__(self, exc_type, exc, traceback):
+        if exc_type is not None:
+            self._sink.close(f"exception: {exc_type.__name__}: {exc}")
+        self.close()
+
+    def observation_spec(self):
+        return self._env.observation_spec()
+
+    def action_spec(self):
+        return self._env.action_spec()
+
+    def reward_spec(self):
+        return self._env.reward_spec()
+
+    def discount_spec(self):
+        return self._env.discount_spec()
+
+    def __getattr__(self, name):
+        # Only called for names not found on the wrapper: task, physics, random_state, ...
+        if name.startswith("__") or name in ("_env", "_sink"):
+            raise AttributeError(name)
+        return getattr(self._env, name)
+
+    # ---- recording --------------------------------------------------------------------
+
+    def _start_episode(self, timestep) -> None:
+        path = self._template.format(episode=self._next_episode)
+        self._sink.file = _EpisodeFile(path, self._next_episode, self._env.task,
+                                       self._env.physics, self._source,
+                                       self._metadata, self._compression, self._flush_every)
+        self._paths.append(path)
+        self._next_episode += 1
+        self._needs_reset = False
+        self._record(timestep, None)
+
+    def _record(self, timestep, action) -> None:
+        file = self._sink.file
+        if file is None:
+            return
+        task, physics = self._env.task, self._env.physics
+        observation = timestep.observation
+        lidar = observation.get("lidar") if isinstance(observation, Mapping) else None
+        if lidar is None:
+            lidar = task.lidar(physics)
+        reward = 0.0 if timestep.reward is None else timestep.reward
+        file.write_step(task.snapshot(physics), lidar, action, reward)
