@@ -1,0 +1,119 @@
+"""Checkpoints: safetensors files (arrays only, nothing is unpickled) written atomically.
+
+A checkpoint holds the whole training state (online and target parameters, dual
+variables, the three optimisers' states, the learner's step and PRNG key) as named
+arrays, plus JSON metadata: the configuration and counters. Files are written to a
+temporary name, flushed and renamed, so a crash leaves the previous checkpoint intact;
+the newest few are kept. Loading validates every file and falls back to the previous
+good one when the newest is corrupt or truncated.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import os
+import re
+from typing import Any
+
+import jax
+import numpy as np
+from safetensors import SafetensorError
+from safetensors.numpy import load_file, save_file
+
+from agent_mpo.config import MPOConfig
+
+FILE_PATTERN = "checkpoint_{step:010d}.safetensors"
+_STEP = re.compile(r"checkpoint_(\d{10})\.safetensors$")
+KEEP = 3
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read; the message names it."""
+
+
+def _flatten(tree) -> dict[str, np.ndarray]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
+
+
+def _unflatten(template, arrays: dict[str, np.ndarray], path: str):
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    values = []
+    for key_path, leaf in leaves:
+        key = jax.tree_util.keystr(key_path)
+        if key not in arrays:
+            raise CheckpointError(f"{path}: missing array {key} (a different configuration?)")
+        value = arrays[key]
+        if value.shape != np.shape(leaf):
+            raise CheckpointError(f"{path}: array {key} has shape {value.shape}, "
+                                  f"expected {np.shape(leaf)} (a different configuration?)")
+        values.append(value)
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
+def save(directory: str, state, config: MPOConfig, counters: dict[str, Any]) -> str:
+    """Writes the checkpoint for `state.steps` atomically; returns its path."""
+    os.makedirs(directory, exist_ok=True)
+    step = int(state.steps)
+    path = os.path.join(directory, FILE_PATTERN.format(step=step))
+    tmp = path + ".tmp"
+    metadata = {"config": json.dumps(config.to_json()), "counters": json.dumps(counters),
+                "format": "goalcycle-agent-mpo/1"}
+    save_file(_flatten(jax.device_get(state)), tmp, metadata=metadata)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    for old in list_checkpoints(directory)[:-KEEP]:
+        os.remove(old)
+    return path
+
+
+def list_checkpoints(directory: str) -> list[str]:
+    """Checkpoint files in `directory`, oldest first."""
+    paths = [p for p in glob.glob(os.path.join(directory, "checkpoint_*.safetensors"))
+             if _STEP.search(p)]
+    return sorted(paths, key=lambda p: int(_STEP.search(p).group(1)))
+
+
+def read_metadata(path: str) -> dict[str, Any]:
+    from safetensors import safe_open
+    try:
+        with safe_open(path, "np") as f:
+            metadata = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({e})") from e
+    if metadata.get("format") != "goalcycle-agent-mpo/1":
+        raise CheckpointError(f"{path}: not a goalcycle agent checkpoint")
+    return {"config": MPOConfig.from_json(json.loads(metadata["config"])),
+            "counters": json.loads(metadata["counters"])}
+
+
+def load(path: str, template):
+    """(state shaped like `template`, config, counters) from one checkpoint file."""
+    meta = read_metadata(path)
+    try:
+        arrays = load_file(path)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({e})") from e
+    return _unflatten(template, arrays, path), meta["config"], meta["counters"]
+
+
+def load_latest(directory: str, template):
+    """The newest readable checkpoint in `directory`, falling back past bad ones; None if none."""
+    for path in reversed(list_checkpoints(directory)):
+        try:
+            return (path,) + load(path, template)
+        except CheckpointError as e:
+            logging.warning("skipping checkpoint: %s", e)
+    return None
+
+
+def latest_config(directory: str) -> MPOConfig | None:
+    for path in reversed(list_checkpoints(directory)):
+        try:
+            return read_metadata(path)["config"]
+        except CheckpointError as e:
+            logging.warning("skipping checkpoint: %s", e)
+    return None

@@ -1,0 +1,149 @@
+"""One configuration record per preset, and the paper's ablations.
+
+Presets:
+  "paper": the appendix's hyperparameter table (LSTM 512, unroll 800, batch 32, 100
+           policy samples, ...). It runs on CPU, slowly.
+  "cpu":   sized by measurement so that training makes progress on a 2-core machine.
+  "smoke": seconds, for tests.
+
+Ablations (the paper's names; letters: Memory, Expert, Dropout, Attention Loss):
+  MEDAL  everything;  ME-AL  no expert dropout;  MED--  no attention loss;
+  -EDAL  an equally sized MLP instead of the LSTM;  M----  memory only (no expert).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+ABLATIONS = {
+    #        memory  expert dropout attention
+    "MEDAL": ("lstm", True, True, True),
+    "ME-AL": ("lstm", True, False, True),
+    "MED--": ("lstm", True, True, False),
+    "-EDAL": ("mlp", True, True, True),
+    "M----": ("lstm", False, False, False),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MPOConfig:
+    preset: str = "paper"
+    ablation: str = "MEDAL"
+
+    # Networks (the paper's appendix: conv 24 2x2, linear 128, LayerNorm, tanh, 256, elu, 256).
+    conv_channels: int = 24
+    torso_sizes: tuple[int, int, int] = (128, 256, 256)
+    core_size: int = 512
+    head_size: int = 256
+    attention_sizes: tuple[int, int] = (32, 64)
+    min_stddev: float = 1e-4
+    init_stddev: float = 0.5
+
+    # MPO (the paper's table).
+    num_samples: int = 100
+    epsilon: float = 2e-2
+    epsilon_mean: float = 2.4e-2
+    epsilon_stddev: float = 7e-5
+    temperature_init: float = 0.325
+    alpha_init: float = 1.0
+    discount: float = 0.99387
+    retrace_lambda: float = 0.95
+
+    # Optimisation.
+    critic_lr: float = 4.8e-4
+    actor_lr: float = 2e-4
+    dual_lr: float = 1e-2
+    max_grad_norm: float = 40.0
+    target_update_period: int = 100
+    attention_weight: float = 10.0
+    attention_scale: float = 16.0  # metres: targets are the AVATAR reading / this
+
+    # Data.
+    batch_size: int = 32
+    unroll_length: int = 800
+    replay_capacity: int = 256        # sequences
+    min_replay_size: int = 32         # sequences before learning starts
+    samples_per_insert: float = 4.0   # learner sequences per actor sequence (0: unlimited)
+    param_sync_period: int = 1        # learner steps between parameter copies to actors
+
+    # Task used by run.py unless --task says otherwise.
+    task: str = "four_goals"
+    task_overrides: tuple[tuple[str, Any], ...] = (
+        ("world_size", 16.0), ("dropout", "probabilistic"))
+
+    def __post_init__(self):
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"ablation={self.ablation!r} is not one of {sorted(ABLATIONS)}")
+        for name in ("core_size", "num_samples", "batch_size", "unroll_length",
+                     "replay_capacity", "target_update_period"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        if self.unroll_length < 2:
+            raise ValueError(f"unroll_length={self.unroll_length} must be >= 2 (Retrace needs a next step)")
+
+    @property
+    def memory(self) -> str:
+        return ABLATIONS[self.ablation][0]
+
+    @property
+    def expert(self) -> bool:
+        return ABLATIONS[self.ablation][1]
+
+    @property
+    def dropout(self) -> bool:
+        return ABLATIONS[self.ablation][2]
+
+    @property
+    def attention(self) -> bool:
+        return ABLATIONS[self.ablation][3]
+
+    def task_kwargs(self) -> dict[str, Any]:
+        """What the ablation means for the training task's co-player and dropout."""
+        kwargs = dict(self.task_overrides)
+        kwargs["coplayer"] = "bot" if self.expert else "none"
+        if not self.dropout:
+            kwargs["dropout"] = "no"
+        elif kwargs.get("dropout", "no") == "no":
+            kwargs["dropout"] = "probabilistic"
+        return kwargs
+
+    def replace(self, **changes) -> "MPOConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_json(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["task_overrides"] = [list(kv) for kv in self.task_overrides]
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "MPOConfig":
+        data = dict(data)
+        for key in ("torso_sizes", "attention_sizes"):
+            data[key] = tuple(data[key])
+        data["task_overrides"] = tuple(tuple(kv) for kv in data["task_overrides"])
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown configuration keys {sorted(unknown)}")
+        return cls(**data)
+
+
+PRESETS: dict[str, MPOConfig] = {
+    "paper": MPOConfig(preset="paper"),
+    # Chosen by measurement on the 2-core machine (benchmarks/learner_speed.py).
+    "cpu": MPOConfig(preset="cpu", core_size=128, head_size=128, torso_sizes=(128, 128, 128),
+                     num_samples=16, batch_size=8, unroll_length=40, replay_capacity=2000,
+                     min_replay_size=16, samples_per_insert=0.0, param_sync_period=10),
+    "smoke": MPOConfig(preset="smoke", conv_channels=4, torso_sizes=(16, 16, 16), core_size=16,
+                       head_size=16, attention_sizes=(8, 8), num_samples=4, batch_size=2,
+                       unroll_length=8, replay_capacity=64, min_replay_size=2,
+                       samples_per_insert=0.0, target_update_period=5,
+                       task_overrides=(("world_size", 16.0), ("dropout", "probabilistic"),
+                                       ("episode_length", 100))),
+}
+
+
+def get_config(preset: str, ablation: str = "MEDAL", **overrides) -> MPOConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not one of {sorted(PRESETS)}")
+    return PRESETS[preset].replace(ablation=ablation, **overrides)

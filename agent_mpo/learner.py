@@ -1,0 +1,178 @@
+"""The MPO learner: Retrace critic, decoupled-KL policy improvement, attention loss.
+
+One `step()` samples a batch of sequences and runs one jit-compiled update:
+  1. unroll the online and target torsos over the sequences from the recorded states;
+  2. Retrace targets from the target critic and target policy (N samples per state);
+  3. critic loss on Q_online(belief, tanh(a_t)) (critic optimiser, critic head only);
+  4. MPO E-step over N actions from the target policy, M-step on the online policy
+     with decoupled mean/stddev KL constraints (actor optimiser: torso, policy head and
+     attention head), dual losses for the temperature and KL multipliers;
+  5. the attention loss: L1 between the attention head's prediction and the AVATAR
+     reading / attention_scale, masked where no co-player is visible, weight 10;
+  6. every `target_update_period` steps the target networks take the online weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from agent_mpo import losses
+from agent_mpo.config import MPOConfig
+from agent_mpo.networks import Networks, Params, embed_action
+from agent_mpo.replay import SequenceReplay
+
+
+class TrainingState(NamedTuple):
+    params: Params
+    target_params: Params
+    duals: losses.MPODuals
+    actor_opt: Any
+    critic_opt: Any
+    dual_opt: Any
+    steps: jax.Array
+    key: jax.Array
+
+
+def _actor_part(params):
+    return {k: v for k, v in params.items() if k != "critic"}
+
+
+def make_optimisers(config: MPOConfig):
+    clip = optax.clip_by_global_norm(config.max_grad_norm)
+    return (optax.chain(clip, optax.adam(config.actor_lr)),
+            optax.chain(clip, optax.adam(config.critic_lr)),
+            optax.adam(config.dual_lr))
+
+
+def init_state(networks: Networks, key: jax.Array) -> TrainingState:
+    config = networks.config
+    key, init_key = jax.random.split(key)
+    params = networks.init(init_key)
+    duals = losses.init_duals(networks.action_dim, config.temperature_init, config.alpha_init)
+    actor_tx, critic_tx, dual_tx = make_optimisers(config)
+    # A copy, not the same buffers: the update donates its input state.
+    target_params = jax.tree.map(jnp.copy, params)
+    return TrainingState(params=params, target_params=target_params, duals=duals,
+                         actor_opt=actor_tx.init(_actor_part(params)),
+                         critic_opt=critic_tx.init(params["critic"]),
+                         dual_opt=dual_tx.init(duals), steps=jnp.zeros((), jnp.int32), key=key)
+
+
+def make_update(networks: Networks):
+    """The pure update function (state, batch, initial_state) -> (state, metrics)."""
+    config = networks.config
+    actor_tx, critic_tx, dual_tx = make_optimisers(config)
+    n = config.num_samples
+
+    def loss_fn(actor_params, critic_params, duals, target_params, batch, carry, key):
+        params = {**actor_params, "critic": critic_params}
+        beliefs, _ = networks.unroll(params, carry, batch["lidar"], batch["prev_reward"],
+                                     batch["is_first"])
+        target_beliefs, _ = networks.unroll(target_params, carry, batch["lidar"],
+                                            batch["prev_reward"], batch["is_first"])
+        target_beliefs = jax.lax.stop_gradient(target_beliefs)
+        actions = batch["action"]                      # (T, B, D), pre-tanh
+        embedded = embed_action(actions)
+
+        # Target policy and critic: N samples per state for v and for the E-step.
+        target_mean, target_stddev = networks.policy(target_params, target_beliefs)
+        samples = losses.gaussian_sample(key, target_mean, target_stddev, n)  # (N, T, B, D)
+        # One sample at a time: no gradient flows here, and N x T x B activations would
+        # not fit in memory at the paper's sizes.
+        sampled_q = jax.lax.stop_gradient(jax.lax.map(
+            lambda u: networks.critic(target_params, target_beliefs, embed_action(u)),
+            samples))                                                        # (N, T, B)
+        v = sampled_q.mean(axis=0)
+        q_taken_target = networks.critic(target_params, target_beliefs, embedded)
+        log_rhos = (losses.gaussian_log_prob(target_mean, target_stddev, actions)
+                    - batch["behaviour_log_prob"])
+        targets = losses.retrace_targets(
+            q_taken_target, v, batch["reward"], config.discount * batch["discount"],
+            log_rhos, config.retrace_lambda)                                # (T-1, B)
+
+        q_online = networks.critic(params, beliefs, embedded)
+        critic_loss = losses.critic_loss(q_online[:-1], jax.lax.stop_gradient(targets))
+
+        online_mean, online_stddev = networks.policy(params, beliefs)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        policy_loss, mpo_stats = losses.mpo_loss(
+            flat(online_mean), flat(online_stddev),
+            jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_stddev)),
+            samples.reshape((n, -1, samples.shape[-1])), sampled_q.reshape((n, -1)), duals,
+            config.epsilon, config.epsilon_mean, config.epsilon_stddev)
+
+        if config.attention:
+            predicted = networks.attention(params, beliefs, embedded)
+            attention = losses.attention_loss(predicted, batch["avatar"] / config.attention_scale,
+                                              batch["avatar_visible"])
+        else:
+            attention = jnp.zeros(())
+        total = policy_loss + critic_loss + config.attention_weight * attention
+        metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss,
+                   "attention_loss": attention, "q_mean": q_online.mean(),
+                   "target_mean": targets.mean(), **mpo_stats}
+        return total, metrics
+
+    grad_fn = jax.grad(loss_fn, argnums=(0, 1, 2), has_aux=True)
+
+    def update(state: TrainingState, batch, carry):
+        key, sample_key = jax.random.split(state.key)
+        actor_params = _actor_part(state.params)
+        (g_actor, g_critic, g_duals), metrics = grad_fn(
+            actor_params, state.params["critic"], state.duals, state.target_params, batch,
+            carry, sample_key)
+        actor_updates, actor_opt = actor_tx.update(g_actor, state.actor_opt, actor_params)
+        critic_updates, critic_opt = critic_tx.update(g_critic, state.critic_opt,
+                                                      state.params["critic"])
+        dual_updates, dual_opt = dual_tx.update(g_duals, state.dual_opt, state.duals)
+        params = {**optax.apply_updates(actor_params, actor_updates),
+                  "critic": optax.apply_updates(state.params["critic"], critic_updates)}
+        duals = losses.clip_duals(optax.apply_updates(state.duals, dual_updates))
+        steps = state.steps + 1
+        target_params = jax.lax.cond(steps % config.target_update_period == 0,
+                                     lambda: params, lambda: state.target_params)
+        return state._replace(params=params, target_params=target_params, duals=duals,
+                              actor_opt=actor_opt, critic_opt=critic_opt, dual_opt=dual_opt,
+                              steps=steps, key=key), metrics
+
+    return update
+
+
+class Learner:
+    """Acme's learner shape: step(), get_variables(), save()/restore() via checkpoint.py."""
+
+    def __init__(self, networks: Networks, replay: SequenceReplay, seed: int = 0,
+                 state: TrainingState | None = None):
+        self.networks = networks
+        self._replay = replay
+        self.state = state if state is not None else init_state(networks, jax.random.PRNGKey(seed))
+        self._update = jax.jit(make_update(networks), donate_argnums=0)
+        self._published = jax.device_get(self.state.params)
+        self.last_metrics: dict[str, float] = {}
+        # A host-side count: other threads may read it while an update donates the state.
+        self._steps = int(self.state.steps)
+
+    def step(self) -> dict[str, float]:
+        batch, carry = self._replay.sample(self.networks.config.batch_size)
+        carry = (jnp.asarray(carry[0]), jnp.asarray(carry[1]))
+        self.state, metrics = self._update(self.state, batch, carry)
+        self.last_metrics = metrics
+        self._steps += 1
+        return metrics
+
+    def publish(self) -> None:
+        """Copies the online parameters to host memory for the actors (numpy arrays)."""
+        self._published = jax.device_get(self.state.params)
+
+    def get_variables(self) -> Params:
+        return self._published
+
+    @property
+    def steps(self) -> int:
+        return self._steps

@@ -1,0 +1,100 @@
+"""Sequence replay: fixed-length chunks of the actor's experience with their start state.
+
+The actor's stream is cut into sequences of `unroll_length` steps every `period` steps.
+Sequences may cross episode boundaries: `is_first` marks where the learner's unroll
+resets the recurrent state, and a zero `discount` ends the returns there (episodes end on
+a time limit, which is treated as terminal). Each sequence carries the recurrent state the
+actor had before its first step, so the learner's unroll starts where acting was.
+
+Storage is a preallocated ring buffer (LIDAR as float16: values lie in [0, 1]) sampled
+uniformly; one lock makes `insert` and `sample` safe across the actor and learner threads.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+FIELDS = {
+    # name: (per-step shape, dtype)
+    "lidar": ((14, 14, 9), np.float16),
+    "prev_reward": ((), np.float32),
+    "avatar": ((3,), np.float32),
+    "avatar_visible": ((), np.float32),
+    "is_first": ((), np.bool_),
+    "action": ((5,), np.float32),          # the pre-tanh Gaussian sample u
+    "behaviour_log_prob": ((), np.float32),
+    "reward": ((), np.float32),
+    "discount": ((), np.float32),          # 0 where the episode ended, else 1
+}
+
+
+class SequenceReplay:
+    """Uniform replay over sequences of `length` steps."""
+
+    def __init__(self, capacity: int, length: int, core_size: int, seed: int = 0):
+        if capacity < 1 or length < 2:
+            raise ValueError(f"capacity={capacity} must be >= 1 and length={length} >= 2")
+        self.capacity, self.length = capacity, length
+        self._data = {name: np.zeros((capacity, length) + shape, dtype)
+                      for name, (shape, dtype) in FIELDS.items()}
+        self._state = np.zeros((capacity, 2, core_size), np.float32)
+        self._size = 0
+        self._next = 0
+        self.inserted = 0
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return self._size
+
+    def insert(self, sequence: dict[str, np.ndarray], initial_state: np.ndarray) -> None:
+        with self._lock:
+            i = self._next
+            for name, array in sequence.items():
+                self._data[name][i] = array
+            self._state[i] = initial_state
+            self._next = (i + 1) % self.capacity
+            self._size = min(self._size + 1, self.capacity)
+            self.inserted += 1
+
+    def sample(self, batch_size: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """(fields as (T, B, ...) float32 arrays, initial states (2, B, core))."""
+        with self._lock:
+            if self._size == 0:
+                raise ValueError("cannot sample from an empty replay")
+            idx = self._rng.integers(self._size, size=batch_size)
+            batch = {name: np.swapaxes(array[idx], 0, 1) for name, array in self._data.items()}
+            state = np.swapaxes(self._state[idx], 0, 1)
+        batch["lidar"] = batch["lidar"].astype(np.float32)
+        return batch, state
+
+
+class SequenceAdder:
+    """Cuts the actor's stream into replay sequences (Acme's adder, without Reverb)."""
+
+    def __init__(self, replay: SequenceReplay, period: int | None = None):
+        self._replay = replay
+        self._length = replay.length
+        self._period = period or replay.length
+        if not 1 <= self._period <= self._length:
+            raise ValueError(f"period={self._period} must lie in [1, {self._length}]")
+        self._steps: list[dict[str, np.ndarray]] = []
+        self._states: list[np.ndarray] = []
+
+    def add(self, observation, is_first: bool, state: np.ndarray, action: np.ndarray,
+            behaviour_log_prob: float, reward: float, discount: float) -> None:
+        """One step: the observation acted on, the state before it, and what followed."""
+        self._steps.append({
+            "lidar": observation["lidar"], "prev_reward": observation["prev_reward"],
+            "avatar": observation["avatar"], "avatar_visible": observation["avatar_visible"],
+            "is_first": is_first, "action": action, "behaviour_log_prob": behaviour_log_prob,
+            "reward": reward, "discount": discount})
+        self._states.append(state)
+        if len(self._steps) == self._length:
+            sequence = {name: np.stack([np.asarray(s[name], dtype=FIELDS[name][1])
+                                        for s in self._steps]) for name in FIELDS}
+            self._replay.insert(sequence, self._states[0])
+            del self._steps[:self._period]
+            del self._states[:self._period]

@@ -1,0 +1,227 @@
+"""Train the MEDAL agent: `python agent_mpo/run.py [--preset cpu] [--steps N] [--logdir DIR]`.
+
+The embedded default runs everything in one process on one machine: an actor thread
+steps the environment and writes sequences into replay while a learner thread trains
+on them, so acting and learning overlap on the two cores (each XLA computation is kept
+to one thread so that they do not oversubscribe the machine). The main thread shows
+progress, logs scalars (TensorBoard and JSONL under --logdir), checkpoints every
+--checkpoint-every seconds and on Ctrl-C, and a run whose --logdir holds a checkpoint
+resumes from it. Replay is not checkpointed: a resumed run refills it.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One XLA thread per computation: the actor's and the learner's run side by side.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
+                                   "intra_op_parallelism_threads=1")
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+if __package__ in (None, ""):  # `python agent_mpo/run.py` from the repository root
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import numpy as np
+import tqdm
+
+from agent_mpo import checkpoint
+from agent_mpo.actor import Actor, make_policy_step
+from agent_mpo.config import ABLATIONS, PRESETS, MPOConfig, get_config
+from agent_mpo.learner import Learner, init_state
+from agent_mpo.networks import Networks
+from agent_mpo.replay import SequenceAdder, SequenceReplay
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0].split(": ", 1)[1])
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                        help="hyperparameters: 'paper' (the appendix table), 'cpu' (sized for "
+                             "a 2-core machine), 'smoke' (seconds, for tests)")
+    parser.add_argument("--steps", type=int, default=1_000_000,
+                        help="environment steps to train for in total (a resumed run counts "
+                             "the steps before it)")
+    parser.add_argument("--logdir", default="runs/medal",
+                        help="where scalars, the JSONL log and checkpoints go; resumes from "
+                             "the newest good checkpoint found there")
+    parser.add_argument("--task", default=None,
+                        help="goalcycle task name (default: the preset's, four_goals in a "
+                             "16 m world with the bot and probabilistic dropout)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the networks and the tasks")
+    parser.add_argument("--ablation", default="MEDAL", choices=sorted(ABLATIONS),
+                        help="the paper's ablations: M(emory) E(xpert) D(ropout) AL (attention "
+                             "loss); a '-' removes one")
+    parser.add_argument("--checkpoint-every", type=float, default=300.0,
+                        help="seconds between checkpoints")
+    parser.add_argument("--log-every", type=float, default=10.0, help="seconds between log rows")
+    parser.add_argument("--distributed", default="none", choices=["none", "ray"],
+                        help="'none': the embedded single-process default")
+    return parser.parse_args(argv)
+
+
+class Training:
+    """The shared state of one embedded run: replay, learner, counters and stop flag."""
+
+    def __init__(self, config: MPOConfig, logdir: str, seed: int):
+        self.config = config
+        self.logdir = logdir
+        self.networks = Networks(config, action_dim=5)
+        self.replay = SequenceReplay(config.replay_capacity, config.unroll_length,
+                                     config.core_size, seed=seed)
+        template = init_state(self.networks, jax.random.PRNGKey(seed))
+        restored = checkpoint.load_latest(logdir, template)
+        self.counters = {"env_steps": 0, "episodes": 0}
+        if restored is not None:
+            path, state, _, counters = restored
+            self.counters.update(counters)
+            print(f"resuming from {path} at {self.counters['env_steps']:,} environment steps")
+        else:
+            state = template
+        self.learner = Learner(self.networks, self.replay, state=state)
+        self.stop = threading.Event()
+        self.lock = threading.Lock()        # counters and scores (the actor, every step)
+        self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
+        self.recent_scores: list[float] = []
+        self.errors: list[BaseException] = []
+
+    def save(self) -> str:
+        with self.state_lock, self.lock:
+            counters = dict(self.counters)
+            # Copied to host under the lock: the next update donates the device buffers.
+            state = jax.device_get(self.learner.state)
+        return checkpoint.save(self.logdir, state, self.config, counters)
+
+
+def act(training: Training, env, seed: int, total_steps: int) -> None:
+    """The actor thread: play episodes, write sequences, refresh parameters."""
+    try:
+        adder = SequenceAdder(training.replay)
+        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed)
+        while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
+            timestep = env.reset()
+            actor.observe_first(timestep)
+            score = 0.0
+            while not timestep.last() and not training.stop.is_set():
+                action = actor.select_action(timestep.observation)
+                timestep = env.step(action)
+                actor.observe(action, timestep)
+                score += timestep.reward
+                with training.lock:
+                    training.counters["env_steps"] += 1
+                    steps = training.counters["env_steps"]
+                if steps % 100 == 0:
+                    actor.update()
+            if timestep.last():
+                with training.lock:
+                    training.counters["episodes"] += 1
+                    training.recent_scores = (training.recent_scores + [score])[-20:]
+    except BaseException as e:  # surfaced by the main thread
+        training.errors.append(e)
+        training.stop.set()
+
+
+def learn(training: Training) -> None:
+    """The learner thread: wait for data, then update as fast as replay allows."""
+    try:
+        config = training.config
+        while not training.stop.is_set():
+            if len(training.replay) < config.min_replay_size:
+                time.sleep(0.05)
+                continue
+            if config.samples_per_insert > 0 and (
+                    training.learner.steps * config.batch_size
+                    > config.samples_per_insert * training.replay.inserted):
+                time.sleep(0.01)  # rate limit: do not outrun the actor
+                continue
+            with training.state_lock:
+                training.learner.step()
+            if training.learner.steps % config.param_sync_period == 0:
+                training.learner.publish()
+    except BaseException as e:
+        training.errors.append(e)
+        training.stop.set()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.distributed == "ray":
+        raise SystemExit("--distributed ray comes with the ADR and Ray issue; "
+                         "the embedded default (--distributed none) runs on one machine")
+    from goalcycle_suite import suite
+    from tensorboardX import SummaryWriter
+
+    config = get_config(args.preset, args.ablation)
+    if args.task:
+        config = config.replace(task=args.task)
+    saved = checkpoint.latest_config(args.logdir)
+    if saved is not None and saved.replace(task=config.task) != config.replace(task=config.task):
+        print(f"note: {args.logdir} holds a run with another configuration; resuming it as saved")
+        config = saved
+    os.makedirs(args.logdir, exist_ok=True)
+    with open(os.path.join(args.logdir, "config.json"), "w") as f:
+        json.dump(config.to_json(), f, indent=2)
+
+    training = Training(config, args.logdir, args.seed)
+    env = suite.load("goalcycle", config.task,
+                     task_kwargs={"random": args.seed + training.counters["episodes"],
+                                  **config.task_kwargs()})
+    writer = SummaryWriter(args.logdir)
+    log = open(os.path.join(args.logdir, "log.jsonl"), "a")
+    threads = [threading.Thread(target=act, args=(training, env, args.seed, args.steps),
+                                name="actor", daemon=True),
+               threading.Thread(target=learn, args=(training,), name="learner", daemon=True)]
+    for thread in threads:
+        thread.start()
+
+    start_steps, start_time = training.counters["env_steps"], time.time()
+    last_log = last_checkpoint = time.time()
+    bar = tqdm.tqdm(total=args.steps, initial=start_steps, unit="step", dynamic_ncols=True)
+    try:
+        while not training.stop.is_set() and training.counters["env_steps"] < args.steps:
+            time.sleep(0.5)
+            steps = training.counters["env_steps"]
+            bar.update(steps - bar.n)
+            metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
+            scores = training.recent_scores
+            score = float(np.mean(scores)) if scores else float("nan")
+            bar.set_postfix(score=f"{score:.1f}", learner=training.learner.steps,
+                            critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
+                            policy=f"{metrics.get('policy_loss', float('nan')):.3f}")
+            now = time.time()
+            if now - last_log >= args.log_every:
+                last_log = now
+                row = {"env_steps": steps, "learner_steps": training.learner.steps,
+                       "episodes": training.counters["episodes"], "score": score,
+                       "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
+                       **metrics}
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                for key, value in row.items():
+                    if key != "env_steps" and np.isfinite(value):
+                        writer.add_scalar(key, value, steps)
+            if now - last_checkpoint >= args.checkpoint_every:
+                last_checkpoint = now
+                training.save()
+    except KeyboardInterrupt:
+        print("\ninterrupted: saving a checkpoint")
+    finally:
+        training.stop.set()
+        for thread in threads:
+            thread.join(timeout=60)
+        bar.close()
+        path = training.save()
+        print(f"checkpoint: {path}")
+        writer.close()
+        log.close()
+    if training.errors:
+        raise training.errors[0]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
