@@ -1,0 +1,72 @@
+"""The MEDAL agent: recurrent MPO with Retrace and the attention loss, in JAX.
+
+    python agent_mpo/run.py --preset cpu --logdir runs/medal      # train
+    actor = agent_mpo.load_actor("runs/medal")                     # evaluate
+"""
+
+from __future__ import annotations
+
+import os
+
+from agent_mpo.config import ABLATIONS, PRESETS, MPOConfig, get_config
+
+
+def _checkpoint_path(path: str) -> str:
+    from agent_mpo import checkpoint
+    if os.path.isdir(path):
+        found = checkpoint.list_checkpoints(path)
+        if not found:
+            raise FileNotFoundError(f"no checkpoint in {path}")
+        return found[-1]
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    return path
+
+
+def load_params(path: str):
+    """(networks, online parameters) from a checkpoint file or the newest good one in a logdir."""
+    import jax
+
+    from agent_mpo import checkpoint
+    from agent_mpo.learner import init_state
+    from agent_mpo.networks import Networks
+
+    directory = path if os.path.isdir(path) else None
+    path = _checkpoint_path(path)
+    config = checkpoint.read_metadata(path)["config"]
+    networks = Networks(config, action_dim=5)
+    template = init_state(networks, jax.random.PRNGKey(0))
+    if directory is not None:
+        loaded = checkpoint.load_latest(directory, template)
+        if loaded is None:
+            raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
+        state = loaded[1]
+    else:
+        state = checkpoint.load(path, template)[0]
+    return networks, jax.device_get(state.params)
+
+
+def load_actor(path: str, deterministic: bool = True, seed: int = 0):
+    """An evaluation actor (observe_first, select_action, observe) for a checkpoint or logdir.
+
+    deterministic=True acts with the Gaussian's mean; False samples as in training.
+    """
+    from agent_mpo.actor import Actor
+    networks, params = load_params(path)
+    return Actor(networks, params, deterministic=deterministic, seed=seed)
+
+
+def actor_factory(path: str, deterministic: bool = True):
+    """A `make_actor(env)` for goalcycle_suite.metrics.measure_ct: loads and compiles once."""
+    from agent_mpo.actor import Actor, make_policy_step
+    networks, params = load_params(path)
+    step = make_policy_step(networks)
+
+    def make_actor(env, seed: int = 0):
+        return Actor(networks, params, deterministic=deterministic, seed=seed, policy_step=step)
+
+    return make_actor
+
+
+__all__ = ["ABLATIONS", "PRESETS", "MPOConfig", "get_config", "load_actor", "load_params",
+           "actor_factory"]

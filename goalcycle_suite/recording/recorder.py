@@ -28,17 +28,17 @@ from typing import Mapping
 
 import dm_env
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.recording import schemas
+from goalcycle_suite.recording.mcap_writer import McapWriter
 from goalcycle_suite.recording.scene import StepEncoder, time_ns, world_update
 from goalcycle_suite.tasks import geometry
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}
+COMPRESSIONS = ("zstd", "lz4", "none")
 # Chunks are finished every `flush_every` steps; this cap only bounds a chunk's memory.
 _CHUNK_SIZE_CAP = 4 * 1024 * 1024
+_ZSTD_LEVEL = 3
 
 
 def package_version() -> str:
@@ -50,6 +50,9 @@ def package_version() -> str:
 
 def _json(value) -> str:
     return json.dumps(value, separators=(",", ":"))
+
+
+_dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 
 
 def _layout_record(layout) -> dict:
@@ -76,9 +79,8 @@ class _EpisodeFile:
         self.path = path
         self._stream = open(path, "wb")
         try:
-            self._writer = Writer(self._stream, chunk_size=_CHUNK_SIZE_CAP,
-                                  compression=_COMPRESSION[compression],
-                                  enable_crcs=True, enable_data_crcs=True)
+            self._writer = McapWriter(self._stream, compression=compression,
+                                      level=_ZSTD_LEVEL, chunk_size=_CHUNK_SIZE_CAP)
             self._writer.start(profile=schemas.PROFILE,
                                library=f"goalcycle_suite/{package_version()}")
             self._channels = self._register_channels()
@@ -95,7 +97,10 @@ class _EpisodeFile:
         self._goal_r2 = float(snapshot.goal_radius) ** 2
         self._inside = np.full(self.num_players, -1, dtype=np.int64)
         self._containing = np.full(self.num_players, -1, dtype=np.int64)
-        self._scores = np.zeros(self.num_players)
+        self._scores = [0.0] * self.num_players
+        self._queue: list = []
+        self._lidar = np.zeros((flush_every, dims.LIDAR_ROWS * dims.LIDAR_COLS,
+                                dims.LIDAR_CHANNELS), dtype=np.float32)
         self._write_episode_metadata(episode, task, snapshot, source, extra_metadata)
 
     def _register_channels(self) -> dict[str, int]:
@@ -149,55 +154,78 @@ class _EpisodeFile:
                                      world_update(layout), 0)
 
     def write_step(self, snapshot, lidar, action, reward) -> None:
-        players = snapshot.players
-        positions = np.array([p.position for p in players])
-        yaws = [p.yaw for p in players]
-        scores = [p.score for p in players]
-        visible = [p.visible for p in players]
-        crouched = [bool(p.crouched) for p in players]
-        geometry.goals_containing(positions, self._goals, self._goal_r2, self._containing)
-        entered = [int(g) if g >= 0 and g != was else None
-                   for g, was in zip(self._containing, self._inside)]
-        self._inside, self._containing = self._containing, self._inside
-        step = snapshot.step
-        rewards = [s - old for s, old in zip(scores, self._scores)]
-        self._scores[:] = scores
-        lidar = np.ascontiguousarray(lidar, dtype=np.float32).reshape(-1, dims.LIDAR_CHANNELS)
-        scene, tf, cloud = self._encoder.encode(step, positions, yaws, scores, visible,
-                                                crouched, lidar)
-        record = {
-            "step": step,
-            "time": step * dims.CONTROL_TIMESTEP,
-            "reward": float(reward),
-            "rewards": rewards,
-            "scores": scores,
-            "action": None if action is None else np.asarray(action, dtype=float).tolist(),
-            "visible": visible,
-            "crouched": crouched,
-            "last_goal": [p.last_goal for p in players],
-            "goal_entered": entered[0],
-            "goals_entered": entered,
-        }
-        t = time_ns(step)
-        add, channels = self._writer.add_message, self._channels
-        add(channels[schemas.TOPIC_TF], t, tf, t)
-        add(channels[schemas.TOPIC_SCENE], t, scene, t)
-        add(channels[schemas.TOPIC_LIDAR], t, cloud, t)
-        add(channels[schemas.TOPIC_STEP], t, json.dumps(record).encode(), t)
+        """Queues one step; every `flush_every` steps the queue is written as one chunk.
+
+        Encoding a batch of steps in one go runs several times faster than the same work
+        interleaved with physics steps (the interpreter's and CPU's caches stay warm).
+        """
+        k = len(self._queue)
+        self._lidar[k] = lidar.reshape(self._lidar.shape[1:])
+        self._queue.append((snapshot, None if action is None else np.array(action, dtype=float),
+                            reward))
         self.steps += 1
-        if self.steps == 1 or self.steps % self._flush_every == 0:
-            self._writer.flush()  # finishes the chunk and writes it out
+        if k + 1 == len(self._lidar) or self.steps == 1:
+            self.flush()
+
+    def flush(self) -> None:
+        """Encodes the queued steps, writes them as a chunk and flushes the file."""
+        if not self._queue:
+            return
+        encoder = self._encoder
+        add, channels = self._writer.add_message, self._channels
+        tf_channel, scene_channel = channels[schemas.TOPIC_TF], channels[schemas.TOPIC_SCENE]
+        lidar_channel, step_channel = channels[schemas.TOPIC_LIDAR], channels[schemas.TOPIC_STEP]
+        containing = self._containing
+        for k, (snapshot, action, reward) in enumerate(self._queue):
+            players = snapshot.players
+            positions = np.array([p.position for p in players])
+            yaws = [p.yaw for p in players]
+            scores = [p.score for p in players]
+            visible = [p.visible for p in players]
+            crouched = [p.crouched for p in players]
+            geometry.goals_containing(positions, self._goals, self._goal_r2, containing)
+            entered = [int(g) if g >= 0 and g != was else None
+                       for g, was in zip(containing.tolist(), self._inside.tolist())]
+            self._inside, containing = containing, self._inside
+            rewards = [s - old for s, old in zip(scores, self._scores)]
+            self._scores = scores
+            step = snapshot.step
+            t = time_ns(step)
+            add(tf_channel, t, encoder.transforms(step, positions, yaws), t)
+            scene = encoder.scene(step, scores, visible, crouched)
+            if scene is not None:
+                add(scene_channel, t, scene, t)
+            add(lidar_channel, t, encoder.lidar(step, self._lidar[k]), t)
+            if action is not None:  # as the task applies it
+                action = [min(max(a, -1.0), 1.0) for a in action.tolist()]
+            add(step_channel, t, _dumps({
+                "step": step,
+                "time": step * dims.CONTROL_TIMESTEP,
+                "reward": float(reward),
+                "rewards": rewards,
+                "scores": scores,
+                "action": action,
+                "visible": visible,
+                "crouched": crouched,
+                "last_goal": [p.last_goal for p in players],
+                "goal_entered": entered[0],
+                "goals_entered": entered,
+            }).encode(), t)
+        self._containing = containing
+        self._queue.clear()
+        self._writer.flush()  # finishes the chunk and writes it out
 
     def close(self, reason: str, complete: bool) -> None:
         if self.closed:
             return
         self.closed = True
         try:
+            self.flush()
             self._writer.add_metadata(schemas.METADATA_END, {
                 "steps": str(max(self.steps - 1, 0)),
                 "complete": "true" if complete else "false",
                 "reason": reason,
-                "final_scores": _json(self._scores.tolist()),
+                "final_scores": _json(list(self._scores)),
             })
             self._writer.finish()
         finally:
@@ -234,8 +262,8 @@ class RecordingEnvironment(dm_env.Environment):
     def __init__(self, env, path_template: str, *, source: str = "synthetic",
                  metadata: Mapping[str, str] | None = None, compression: str = "zstd",
                  flush_every: int = 60, first_episode: int = 0):
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression={compression!r} is not one of {sorted(_COMPRESSION)}")
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression={compression!r} is not one of {COMPRESSIONS}")
         if int(flush_every) < 1:
             raise ValueError(f"flush_every={flush_every!r} must be a positive number of steps")
         try:
@@ -329,9 +357,11 @@ class RecordingEnvironment(dm_env.Environment):
     # ---- recording --------------------------------------------------------------------
 
     def _start_episode(self, timestep) -> None:
+        # The physics can change at a reset (composer recompiles on request).
+        self._task, self._physics = self._env.task, self._env.physics
         path = self._template.format(episode=self._next_episode)
-        self._sink.file = _EpisodeFile(path, self._next_episode, self._env.task,
-                                       self._env.physics, self._source,
+        self._sink.file = _EpisodeFile(path, self._next_episode, self._task,
+                                       self._physics, self._source,
                                        self._metadata, self._compression, self._flush_every)
         self._paths.append(path)
         self._next_episode += 1
@@ -342,9 +372,9 @@ class RecordingEnvironment(dm_env.Environment):
         file = self._sink.file
         if file is None:
             return
-        task, physics = self._env.task, self._env.physics
+        task, physics = self._task, self._physics
         observation = timestep.observation
-        lidar = observation.get("lidar") if isinstance(observation, Mapping) else None
+        lidar = observation.get("lidar") if isinstance(observation, dict) else None
         if lidar is None:
             lidar = task.lidar(physics)
         reward = 0.0 if timestep.reward is None else timestep.reward

@@ -1,19 +1,20 @@
 """Foxglove messages of a recording: the static world once, the players every step.
 
-The per-step encoder keeps one protobuf message per topic and rewrites only the fields
-that change (positions, times, texts), then serialises it: building messages anew each
-step costs several times more. The terrain mesh is packed with numpy.
+The static world is built with Foxglove's protobuf classes (its terrain mesh packed with
+numpy). The per-step messages are assembled from cached wire bytes (see StepEncoder):
+building them with the classes each step would cost a fifth of a step.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 
 import numba
 import numpy as np
-from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from goalcycle_suite import dimensions as dims
@@ -183,6 +184,41 @@ def world_update(layout) -> bytes:
     return update.SerializeToString()
 
 
+# ---- per-step messages --------------------------------------------------------------
+#
+# Each step's messages are assembled from cached wire bytes: the parts that never change
+# (frame names, primitives' sizes and colours, point cloud fields) are serialised once
+# by the protobuf classes, and only the timestamp, the poses and the point data are
+# packed per step. Fields are written once each and in field-number order, so any
+# protobuf decoder (Foxglove's included) reads them as the protobuf classes would.
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    """A length-delimited field (sub-message, string or bytes)."""
+    return _varint((number << 3) | 2) + _varint(len(payload)) + payload
+
+
+def _timestamp_field(ns: int) -> bytes:
+    """Field 1 (`timestamp`, a google.protobuf.Timestamp) of SceneEntity, FrameTransform
+    and PointCloud."""
+    seconds, nanos = divmod(ns, 1_000_000_000)
+    payload = b""
+    if seconds:
+        payload += b"\x08" + _varint(seconds)
+    if nanos:
+        payload += b"\x10" + _varint(nanos)
+    return _field(1, payload)
+
+
+# translation (field 4, Vector3) and rotation (field 5, Quaternion) of a FrameTransform.
+_POSE_FIELDS = struct.Struct("<BBBdBdBdBBBdBdBdBd")
+
+
+def _pose_fields(x: float, y: float, z: float, qz: float, qw: float) -> bytes:
+    return _POSE_FIELDS.pack(0x22, 27, 0x09, x, 0x11, y, 0x19, z,
+                             0x2A, 36, 0x09, 0.0, 0x11, 0.0, 0x19, qz, 0x21, qw)
+
+
 @numba.njit(cache=True)
 def _lidar_points(lidar, directions, class_rgba, view, quantum, xyz, rgba):
     """Writes each ray hit's point (avatar frame) and class colour; returns the count."""
@@ -204,37 +240,58 @@ def _lidar_points(lidar, directions, class_rgba, view, quantum, xyz, rgba):
     return n
 
 
+def player_frame(player: int) -> str:
+    return f"player_{player}"
+
+
+def avatar_label(player: int, score: float, visible: bool) -> str:
+    name = "focal" if player == 0 else f"co-player {player}"
+    text = f"{name}: {score:g}"
+    return text if visible else text + " (hidden)"
+
+
+def _avatar_entity_body(player: int, label: str, visible: bool, crouched: bool) -> bytes:
+    """A player's SceneEntity without its timestamp: a sphere, a heading arrow and a
+    score text in the player's own frame (frame-locked, so /tf moves them)."""
+    entity = SceneEntity(frame_id=player_frame(player), id=player_frame(player),
+                         frame_locked=True)
+    rgba = FOCAL_RGBA if player == 0 else COPLAYER_RGBA
+    alpha = 1.0 if visible else HIDDEN_ALPHA
+    arrow = entity.arrows.add(shaft_length=0.6, shaft_diameter=0.08, head_length=0.3,
+                              head_diameter=0.2)
+    _set_pose(arrow.pose, (0.0, 0.0, 0.0))
+    _set_color(arrow.color, (1.0, 1.0, 1.0, alpha))
+    sphere = entity.spheres.add()
+    _set_pose(sphere.pose, (0.0, 0.0, 0.0))
+    d = 2 * (dims.CROUCH_RADIUS if crouched else dims.AVATAR_RADIUS)
+    _set(sphere.size, (d, d, d))
+    _set_color(sphere.color, (*rgba[:3], alpha))
+    text = entity.texts.add(billboard=True, font_size=14, scale_invariant=True, text=label)
+    _set_pose(text.pose, (0.0, 0.0, 1.2))
+    _set_color(text.color, (*TEXT_RGBA[:3], 1.0 if visible else 0.6))
+    return entity.SerializeToString()
+
+
 class StepEncoder:
-    """Serialises the per-step /scene, /tf and /lidar messages of `num_players` players."""
+    """Serialises the per-step /scene, /tf and /lidar messages of `num_players` players.
+
+    /scene: each player's entity lives in frame player_<i> and is frame-locked, so the
+    transforms on /tf move it; the entity itself changes only with its score text,
+    visibility or crouch, and its bytes are cached per such state.
+    /lidar: a PointCloud in frame player_0 (the focal avatar's frame, x forward).
+    """
 
     POINT_STRIDE = 16  # x, y, z float32; red, green, blue, alpha uint8
 
     def __init__(self, num_players: int):
         self.num_players = num_players
-        self._scene = SceneUpdate()
-        self._avatar_refs = []
-        self._texts: list[str | None] = [None] * num_players
-        self._visible: list[bool | None] = [None] * num_players
-        self._crouched: list[bool | None] = [None] * num_players
-        for i in range(num_players):
-            rgba = FOCAL_RGBA if i == 0 else COPLAYER_RGBA
-            e = self._scene.entities.add(frame_id=WORLD_FRAME, id=f"player_{i}")
-            sphere = e.spheres.add()
-            sphere.pose.orientation.w = 1.0
-            arrow = e.arrows.add(shaft_length=0.6, shaft_diameter=0.08, head_length=0.3,
-                                 head_diameter=0.2)
-            _set_color(arrow.color, (1.0, 1.0, 1.0, 1.0))
-            text = e.texts.add(billboard=True, font_size=14, scale_invariant=True)
-            text.pose.orientation.w = 1.0
-            _set_color(text.color, TEXT_RGBA)
-            self._avatar_refs.append((e.timestamp, sphere, arrow, text, rgba))
-        self._tf = FrameTransforms()
-        self._tf_refs = []
-        for i in range(num_players):
-            tr = self._tf.transforms.add(parent_frame_id=WORLD_FRAME, child_frame_id=f"player_{i}")
-            tr.rotation.w = 1.0
-            self._tf_refs.append((tr.timestamp, tr.translation, tr.rotation))
-        self._cloud = PointCloud(frame_id=WORLD_FRAME, point_stride=self.POINT_STRIDE)
+        self._bodies: dict[tuple, bytes] = {}
+        self._last_state = None
+        self._timestamps: dict[int, bytes] = {}
+        self._frames = [_field(2, WORLD_FRAME.encode()) + _field(3, player_frame(i).encode())
+                        for i in range(num_players)]
+        cloud = PointCloud(frame_id=player_frame(0), point_stride=self.POINT_STRIDE)
+        _set_pose(cloud.pose, (0.0, 0.0, 0.0))
         for name, offset, kind in [("x", 0, PackedElementField.FLOAT32),
                                    ("y", 4, PackedElementField.FLOAT32),
                                    ("z", 8, PackedElementField.FLOAT32),
@@ -242,71 +299,51 @@ class StepEncoder:
                                    ("green", 13, PackedElementField.UINT8),
                                    ("blue", 14, PackedElementField.UINT8),
                                    ("alpha", 15, PackedElementField.UINT8)]:
-            self._cloud.fields.add(name=name, offset=offset, type=kind)
-        self._cloud_time = self._cloud.timestamp
-        self._cloud_position = self._cloud.pose.position
-        self._cloud_rotation = self._cloud.pose.orientation
+            cloud.fields.add(name=name, offset=offset, type=kind)
+        self._cloud_body = cloud.SerializeToString()  # fields 2-5
         self._directions = np.ascontiguousarray(local_ray_directions())
         self._class_rgba = np.asarray(LIDAR_CLASS_RGBA, dtype=np.uint8)
         self._points = np.zeros((len(self._directions), 4), dtype=np.float32)
         self._point_bytes = self._points.view(np.uint8)
 
-    @staticmethod
-    def label(player: int, score: float, visible: bool) -> str:
-        name = "focal" if player == 0 else f"co-player {player}"
-        text = f"{name}: {score:g}"
-        return text if visible else text + " (hidden)"
+    def timestamp(self, step: int) -> bytes:
+        stamp = self._timestamps.get(step)
+        if stamp is None:
+            stamp = self._timestamps[step] = _timestamp_field(time_ns(step))
+        return stamp
 
-    def encode(self, step: int, positions, yaws, scores, visible, crouched, lidar):
-        """(scene, tf, lidar) message bytes; `lidar` is the (196, 9) float32 reading."""
-        seconds, nanos = divmod(time_ns(step), 1_000_000_000)
-        for i, (stamp, sphere, arrow, text, rgba) in enumerate(self._avatar_refs):
+    def scene(self, step: int, scores, visible, crouched) -> bytes | None:
+        """The players' entities, or None when none of them changed since the last call
+        (the frame-locked entities follow /tf meanwhile)."""
+        state = (scores, visible, crouched)
+        if state == self._last_state:
+            return None
+        self._last_state = state
+        stamp = self.timestamp(step)
+        out = []
+        for i in range(self.num_players):
+            key = (i, scores[i], visible[i], crouched[i])
+            body = self._bodies.get(key)
+            if body is None:
+                body = self._bodies[key] = _avatar_entity_body(
+                    i, avatar_label(i, scores[i], visible[i]), visible[i], crouched[i])
+            out.append(_field(2, stamp + body))
+        return b"".join(out)
+
+    def transforms(self, step: int, positions, yaws) -> bytes:
+        stamp = self.timestamp(step)
+        out = []
+        for i in range(self.num_players):
             x, y, z = positions[i]
-            qz, qw = math.sin(yaws[i] / 2.0), math.cos(yaws[i] / 2.0)
-            stamp.seconds = seconds
-            stamp.nanos = nanos
-            p = sphere.pose.position
-            p.x, p.y, p.z = x, y, z
-            pose = arrow.pose
-            p = pose.position
-            p.x, p.y, p.z = x, y, z
-            q = pose.orientation
-            q.z, q.w = qz, qw
-            p = text.pose.position
-            p.x, p.y, p.z = x, y, z + 1.2
-            label = self.label(i, scores[i], visible[i])
-            if label != self._texts[i]:
-                text.text = label
-                self._texts[i] = label
-            if visible[i] != self._visible[i]:
-                alpha = 1.0 if visible[i] else HIDDEN_ALPHA
-                _set_color(sphere.color, (*rgba[:3], alpha))
-                arrow.color.a = alpha
-                text.color.a = 1.0 if visible[i] else 0.6
-                self._visible[i] = visible[i]
-            if crouched[i] != self._crouched[i]:
-                d = 2 * (dims.CROUCH_RADIUS if crouched[i] else dims.AVATAR_RADIUS)
-                s = sphere.size
-                s.x = s.y = s.z = d
-                self._crouched[i] = crouched[i]
-        scene = self._scene.SerializeToString()
+            half = 0.5 * yaws[i]
+            transform = stamp + self._frames[i] + _pose_fields(x, y, z, math.sin(half),
+                                                               math.cos(half))
+            out.append(_field(1, transform))
+        return b"".join(out)
 
-        for i, (stamp, translation, rotation) in enumerate(self._tf_refs):
-            stamp.seconds = seconds
-            stamp.nanos = nanos
-            x, y, z = positions[i]
-            translation.x, translation.y, translation.z = x, y, z
-            rotation.z, rotation.w = math.sin(yaws[i] / 2.0), math.cos(yaws[i] / 2.0)
-        tf = self._tf.SerializeToString()
-
+    def lidar(self, step: int, lidar: np.ndarray) -> bytes:
+        """`lidar` is the (196, 9) float32 reading."""
         n = _lidar_points(lidar, self._directions, self._class_rgba, dims.VIEW_DISTANCE,
                           LIDAR_QUANTUM, self._points, self._point_bytes)
-        self._cloud_time.seconds = seconds
-        self._cloud_time.nanos = nanos
-        p = self._cloud_position
-        p.x, p.y, p.z = positions[0]
-        q = self._cloud_rotation
-        q.z, q.w = math.sin(yaws[0] / 2.0), math.cos(yaws[0] / 2.0)
-        self._cloud.data = self._point_bytes[:n].tobytes()
-        cloud = self._cloud.SerializeToString()
-        return scene, tf, cloud
+        return (self.timestamp(step) + self._cloud_body
+                + _field(6, self._point_bytes[:n].tobytes()))
