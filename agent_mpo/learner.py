@@ -85,9 +85,10 @@ def make_update(networks: Networks):
         samples = losses.gaussian_sample(key, target_mean, target_stddev, n)  # (N, T, B, D)
         # One sample at a time: no gradient flows here, and N x T x B activations would
         # not fit in memory at the paper's sizes.
+        per_sample = target_beliefs.shape[0] * target_beliefs.shape[1] * config.head_size
         sampled_q = jax.lax.stop_gradient(jax.lax.map(
             lambda u: networks.critic(target_params, target_beliefs, embed_action(u)),
-            samples))                                                        # (N, T, B)
+            samples, batch_size=max(1, min(n, 2**24 // per_sample))))       # (N, T, B)
         v = sampled_q.mean(axis=0)
         q_taken_target = networks.critic(target_params, target_beliefs, embedded)
         log_rhos = (losses.gaussian_log_prob(target_mean, target_stddev, actions)

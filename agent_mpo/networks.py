@@ -33,25 +33,57 @@ NETWORK_INPUTS = ("lidar", "prev_reward")   # what the networks read
 LOSS_TARGETS = ("avatar", "avatar_visible")  # privileged: loss targets only
 
 
-class Torso(nn.Module):
-    """Encoder and memory core for one time step."""
+class Encoder(nn.Module):
+    """LIDAR and previous reward -> encoded observation, over any leading dimensions."""
 
     config: MPOConfig
 
     @nn.compact
-    def __call__(self, carry: Carry, lidar: jax.Array, prev_reward: jax.Array):
+    def __call__(self, lidar: jax.Array, prev_reward: jax.Array):
         c = self.config
-        x = nn.relu(nn.Conv(c.conv_channels, (2, 2), padding="VALID", name="conv")(lidar))
+        # The 2x2 "valid" convolution as one dense layer over each cell's 2x2 patch: the
+        # same function and parameter count, about 3x faster than XLA's CPU convolution.
+        patches = jnp.concatenate([lidar[..., :-1, :-1, :], lidar[..., 1:, :-1, :],
+                                   lidar[..., :-1, 1:, :], lidar[..., 1:, 1:, :]], axis=-1)
+        x = nn.relu(nn.Dense(c.conv_channels, name="conv")(patches))
         x = x.reshape(x.shape[:-3] + (-1,))
         x = jnp.concatenate([x, prev_reward[..., None]], axis=-1)
         x = jnp.tanh(nn.LayerNorm(name="norm")(nn.Dense(c.torso_sizes[0], name="linear_0")(x)))
         x = nn.elu(nn.Dense(c.torso_sizes[1], name="linear_1")(x))
-        x = nn.Dense(c.torso_sizes[2], name="linear_2")(x)
+        return nn.Dense(c.torso_sizes[2], name="linear_2")(x)
+
+
+class Core(nn.Module):
+    """The memory: an LSTM, or for the -EDAL ablation an MLP of the same width."""
+
+    config: MPOConfig
+
+    @nn.compact
+    def __call__(self, carry: Carry, encoded: jax.Array):
+        c = self.config
         if c.memory == "lstm":
-            carry, belief = nn.OptimizedLSTMCell(c.core_size, name="lstm")(carry, x)
-        else:  # the -EDAL ablation: no memory, same width
-            belief = nn.elu(nn.Dense(c.core_size, name="mlp")(x))
-        return carry, belief
+            return nn.OptimizedLSTMCell(c.core_size, name="lstm")(carry, encoded)
+        return carry, nn.elu(nn.Dense(c.core_size, name="mlp")(encoded))
+
+
+class Torso(nn.Module):
+    """Encoder then core. `encode` and `core` are also applied apart: the learner encodes
+    a whole (T, B) sequence in one batch and scans only the core over time."""
+
+    config: MPOConfig
+
+    def setup(self):
+        self.encoder = Encoder(self.config)
+        self.memory = Core(self.config)
+
+    def __call__(self, carry: Carry, lidar: jax.Array, prev_reward: jax.Array):
+        return self.memory(carry, self.encoder(lidar, prev_reward))
+
+    def encode(self, lidar, prev_reward):
+        return self.encoder(lidar, prev_reward)
+
+    def core(self, carry, encoded):
+        return self.memory(carry, encoded)
 
 
 class PolicyHead(nn.Module):
@@ -128,14 +160,16 @@ class Networks:
 
     def unroll(self, params: Params, carry: Carry, lidar, prev_reward, is_first):
         """Beliefs over a (T, B, ...) sequence; the state resets where is_first (T, B)."""
+        variables = {"params": params["torso"]}
+        encoded = self._torso.apply(variables, lidar, prev_reward, method=Torso.encode)
 
         def step(carry, inputs):
-            lidar_t, reward_t, first_t = inputs
+            encoded_t, first_t = inputs
             keep = (1.0 - first_t.astype(jnp.float32))[:, None]
             carry = jax.tree.map(lambda s: s * keep, carry)
-            return self.torso_step(params, carry, lidar_t, reward_t)
+            return self._torso.apply(variables, carry, encoded_t, method=Torso.core)
 
-        final, beliefs = jax.lax.scan(step, carry, (lidar, prev_reward, is_first))
+        final, beliefs = jax.lax.scan(step, carry, (encoded, is_first))
         return beliefs, final
 
     def policy(self, params: Params, belief):
