@@ -131,9 +131,11 @@ class MPOConfig:
 PRESETS: dict[str, MPOConfig] = {
     "paper": MPOConfig(preset="paper"),
     # Chosen by measurement on the 2-core machine (benchmarks/learner_speed.py).
-    "cpu": MPOConfig(preset="cpu", core_size=128, head_size=128, torso_sizes=(128, 128, 128),
-                     num_samples=16, batch_size=8, unroll_length=40, replay_capacity=2000,
-                     min_replay_size=16, samples_per_insert=0.0, param_sync_period=10),
+    # The paper's encoder; a 256-unit LSTM, 40-step unrolls, batches of 8 and 16 policy
+    # samples keep the actor near 1,000 steps/s and the learner well ahead of it.
+    "cpu": MPOConfig(preset="cpu", core_size=256, head_size=256, num_samples=16, batch_size=8,
+                     unroll_length=40, replay_capacity=4000, min_replay_size=16,
+                     samples_per_insert=0.0, param_sync_period=10),
     "smoke": MPOConfig(preset="smoke", conv_channels=4, torso_sizes=(16, 16, 16), core_size=16,
                        head_size=16, attention_sizes=(8, 8), num_samples=4, batch_size=2,
                        unroll_length=8, replay_capacity=64, min_replay_size=2,

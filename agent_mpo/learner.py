@@ -86,8 +86,9 @@ def make_update(networks: Networks):
         # One sample at a time: no gradient flows here, and N x T x B activations would
         # not fit in memory at the paper's sizes.
         per_sample = target_beliefs.shape[0] * target_beliefs.shape[1] * config.head_size
+        projected = networks.critic_projection(target_params, target_beliefs)
         sampled_q = jax.lax.stop_gradient(jax.lax.map(
-            lambda u: networks.critic(target_params, target_beliefs, embed_action(u)),
+            lambda u: networks.critic_from_projection(target_params, projected, embed_action(u)),
             samples, batch_size=max(1, min(n, 2**24 // per_sample))))       # (N, T, B)
         v = sampled_q.mean(axis=0)
         q_taken_target = networks.critic(target_params, target_beliefs, embedded)

@@ -103,15 +103,33 @@ class PolicyHead(nn.Module):
 
 
 class CriticHead(nn.Module):
+    """Q(belief, action) = MLP(LayerNorm(W_b belief + W_a action + c)).
+
+    The first layer is split into its belief and action parts so that the learner can
+    project each belief once and reuse it for all N sampled actions: the same function,
+    several times cheaper at the paper's 100 samples.
+    """
+
     config: MPOConfig
 
-    @nn.compact
+    def setup(self):
+        size = self.config.head_size
+        self.belief_projection = nn.Dense(size)
+        self.action_projection = nn.Dense(size, use_bias=False)
+        self.norm = nn.LayerNorm()
+        self.hidden = nn.Dense(size)
+        self.value = nn.Dense(1)
+
+    def project(self, belief):
+        return self.belief_projection(jax.lax.stop_gradient(belief))
+
+    def from_projection(self, projected, action):
+        x = nn.elu(self.norm(projected + self.action_projection(action)))
+        x = nn.elu(self.hidden(x))
+        return self.value(x)[..., 0]
+
     def __call__(self, belief, action):
-        c = self.config
-        x = jnp.concatenate([jax.lax.stop_gradient(belief), action], axis=-1)
-        x = nn.elu(nn.LayerNorm()(nn.Dense(c.head_size)(x)))
-        x = nn.elu(nn.Dense(c.head_size)(x))
-        return nn.Dense(1)(x)[..., 0]
+        return self.from_projection(self.project(belief), action)
 
 
 class AttentionHead(nn.Module):
@@ -177,6 +195,15 @@ class Networks:
 
     def critic(self, params: Params, belief, embedded_action):
         return CriticHead(self.config).apply({"params": params["critic"]}, belief, embedded_action)
+
+    def critic_projection(self, params: Params, belief):
+        """The belief's part of the critic's first layer, to reuse across sampled actions."""
+        return CriticHead(self.config).apply({"params": params["critic"]}, belief,
+                                             method=CriticHead.project)
+
+    def critic_from_projection(self, params: Params, projected, embedded_action):
+        return CriticHead(self.config).apply({"params": params["critic"]}, projected,
+                                             embedded_action, method=CriticHead.from_projection)
 
     def attention(self, params: Params, belief, embedded_action):
         return AttentionHead(self.config).apply({"params": params["attention"]}, belief,
