@@ -33,9 +33,17 @@ def load_params(path: str):
 
     directory = path if os.path.isdir(path) else None
     path = _checkpoint_path(path)
-    config = checkpoint.read_metadata(path)["config"]
+    if directory is not None:
+        # The newest *readable* checkpoint's configuration: a corrupt newest file is
+        # skipped here as load_latest skips it below.
+        config = checkpoint.latest_config(directory)
+        if config is None:
+            raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
+    else:
+        config = checkpoint.read_metadata(path)["config"]
     networks = Networks(config, action_dim=5)
-    template = init_state(networks, jax.random.PRNGKey(0))
+    # Loading needs only the tree's structure and shapes: no parameters are initialised.
+    template = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
     if directory is not None:
         loaded = checkpoint.load_latest(directory, template)
         if loaded is None:

@@ -4,13 +4,15 @@ A checkpoint holds the whole training state (online and target parameters, dual
 variables, the three optimisers' states, the learner's step and PRNG key) as named
 arrays, plus JSON metadata: the configuration and counters. Files are written to a
 temporary name, flushed and renamed, so a crash leaves the previous checkpoint intact;
-the newest few are kept. Loading validates every file and falls back to the previous
-good one when the newest is corrupt or truncated.
+the newest few are kept. Loading validates every file (its header, its metadata and a
+SHA-256 digest of the arrays, which safetensors itself does not check) and falls back to
+the previous good one when the newest is corrupt or truncated.
 """
 
 from __future__ import annotations
 
 import glob
+import hashlib
 import json
 import logging
 import os
@@ -38,6 +40,16 @@ def _flatten(tree) -> dict[str, np.ndarray]:
     return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
 
 
+def _digest(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 over every array's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(json.dumps([key, a.dtype.str, list(a.shape)]).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _unflatten(template, arrays: dict[str, np.ndarray], path: str):
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     values = []
@@ -59,9 +71,10 @@ def save(directory: str, state, config: MPOConfig, counters: dict[str, Any]) -> 
     step = int(state.steps)
     path = os.path.join(directory, FILE_PATTERN.format(step=step))
     tmp = path + ".tmp"
+    arrays = _flatten(jax.device_get(state))
     metadata = {"config": json.dumps(config.to_json()), "counters": json.dumps(counters),
-                "format": "goalcycle-agent-mpo/1"}
-    save_file(_flatten(jax.device_get(state)), tmp, metadata=metadata)
+                "format": "goalcycle-agent-mpo/1", "sha256": _digest(arrays)}
+    save_file(arrays, tmp, metadata=metadata)
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -86,8 +99,12 @@ def read_metadata(path: str) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a readable checkpoint ({e})") from e
     if metadata.get("format") != "goalcycle-agent-mpo/1":
         raise CheckpointError(f"{path}: not a goalcycle agent checkpoint")
-    return {"config": MPOConfig.from_json(json.loads(metadata["config"])),
-            "counters": json.loads(metadata["counters"])}
+    try:
+        return {"config": MPOConfig.from_json(json.loads(metadata["config"])),
+                "counters": json.loads(metadata["counters"]),
+                "sha256": metadata.get("sha256")}  # None in files from before the digest
+    except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
+        raise CheckpointError(f"{path}: unreadable checkpoint metadata ({e!r})") from e
 
 
 def load(path: str, template):
@@ -97,6 +114,9 @@ def load(path: str, template):
         arrays = load_file(path)
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({e})") from e
+    if meta["sha256"] is not None and _digest(arrays) != meta["sha256"]:
+        raise CheckpointError(f"{path}: corrupt checkpoint (the arrays do not match the "
+                              "SHA-256 digest written with them)")
     return _unflatten(template, arrays, path), meta["config"], meta["counters"]
 
 

@@ -3,7 +3,8 @@
 One `step()` samples a batch of sequences and runs one jit-compiled update:
   1. unroll the online and target torsos over the sequences from the recorded states;
   2. Retrace targets from the target critic and target policy (N samples per state);
-  3. critic loss on Q_online(belief, tanh(a_t)) (critic optimiser, critic head only);
+  3. critic loss on Q_online(belief, tanh(a_t)) (the critic optimiser updates the critic
+     head; the loss also trains the shared encoder and LSTM through the actor optimiser);
   4. MPO E-step over N actions from the target policy, M-step on the online policy
      with decoupled mean/stddev KL constraints (actor optimiser: torso, policy head and
      attention head), dual losses for the temperature and KL multipliers;

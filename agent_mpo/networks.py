@@ -3,15 +3,18 @@
     LIDAR (14,14,9) --conv 24 2x2, relu--> flatten ++ prev_reward --linear 128, LayerNorm,
     tanh, linear 256, elu, linear 256--> encoded --LSTM (or equally sized MLP)--> belief
     belief --> policy head: diagonal Gaussian over pre-tanh actions (actions = tanh(u))
-    stop_gradient(belief), tanh(u) --> critic head: Q
+    belief, tanh(u) --> critic head: Q
     belief, tanh(u) --> attention head: MLP 32, 64 (relu) --> the co-player's egocentric
     position / attention_scale (the AVATAR reading is a target, never an input)
 
 Flax linen rather than Haiku: it is maintained, and its init/apply functions keep the
 parameters a plain tree, which the target networks, the optimisers' partition and the
 checkpoints all use as is. Parameter tree: {"torso", "policy", "critic", "attention"}.
-The paper trains the critic with its own optimiser "applied only to the critic network",
-so the critic reads the belief through a stop-gradient.
+The paper's critic optimiser is "applied only to the critic network" and its actor
+optimiser to "policy, encoder, RNN and attention loss networks": the critic's loss also
+trains the shared encoder and LSTM, with the actor's optimiser. (Cutting that gradient
+leaves the belief to the policy and attention losses alone, and the agent then fails to
+learn even a bandit whose answer is in the LIDAR: tests/test_agent_learning.py.)
 """
 
 from __future__ import annotations
@@ -121,7 +124,7 @@ class CriticHead(nn.Module):
         self.value = nn.Dense(1)
 
     def project(self, belief):
-        return self.belief_projection(jax.lax.stop_gradient(belief))
+        return self.belief_projection(belief)
 
     def from_projection(self, projected, action):
         x = nn.elu(self.norm(projected + self.action_projection(action)))

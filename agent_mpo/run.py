@@ -19,6 +19,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
 
 import argparse
 import json
+import signal
 import sys
 import threading
 import time
@@ -73,7 +74,10 @@ class Training:
         self.networks = Networks(config, action_dim=5)
         self.replay = SequenceReplay(config.replay_capacity, config.unroll_length,
                                      config.core_size, seed=seed)
-        template = init_state(self.networks, jax.random.PRNGKey(seed))
+        key = jax.random.PRNGKey(seed)
+        # Loading needs only the state's structure and shapes; a fresh state is initialised
+        # as one compiled computation (op by op took ~6 s on the 2-core machine).
+        template = jax.eval_shape(lambda k: init_state(self.networks, k), key)
         restored = checkpoint.load_latest(logdir, template)
         self.counters = {"env_steps": 0, "episodes": 0}
         if restored is not None:
@@ -81,7 +85,7 @@ class Training:
             self.counters.update(counters)
             print(f"resuming from {path} at {self.counters['env_steps']:,} environment steps")
         else:
-            state = template
+            state = jax.jit(init_state, static_argnums=0)(self.networks, key)
         self.learner = Learner(self.networks, self.replay, state=state)
         self.stop = threading.Event()
         self.lock = threading.Lock()        # counters and scores (the actor, every step)
@@ -106,7 +110,9 @@ def act(training: Training, env, seed: int, total_steps: int) -> None:
             timestep = env.reset()
             actor.observe_first(timestep)
             score = 0.0
-            while not timestep.last() and not training.stop.is_set():
+            # --steps is exact: the last episode stops at the step budget.
+            while (not timestep.last() and not training.stop.is_set()
+                   and training.counters["env_steps"] < total_steps):
                 action = actor.select_action(timestep.observation)
                 timestep = env.step(action)
                 actor.observe(action, timestep)
@@ -147,8 +153,17 @@ def learn(training: Training) -> None:
         training.stop.set()
 
 
+def _stop_on_sigterm() -> None:
+    """`kill` (SIGTERM) stops a run as Ctrl-C does, with a final checkpoint."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    _stop_on_sigterm()
     if args.distributed == "ray":
         raise SystemExit("--distributed ray comes with the ADR and Ray issue; "
                          "the embedded default (--distributed none) runs on one machine")

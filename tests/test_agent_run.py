@@ -1,0 +1,254 @@
+"""End-to-end tests of agent_mpo/run.py and of the evaluation entry points
+(agent_mpo.load_actor, agent_mpo.actor_factory with goalcycle_suite.metrics.measure_ct).
+
+Compiling the learner's update dominates a short run; compiled executables are kept in a
+per-session JAX compilation cache (a fresh temporary directory) that the Ctrl-C
+subprocess shares.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import pathlib
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import agent_mpo
+from agent_mpo import checkpoint, run
+from agent_mpo.config import MPOConfig, get_config
+from agent_mpo.learner import init_state, make_update
+from agent_mpo.networks import Networks
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SMOKE = get_config("smoke")
+METRIC_KEYS = {"critic_loss", "policy_loss", "attention_loss"}
+
+
+def compilation_cache_dir() -> str:
+    """Turns on JAX's persistent compilation cache for this session (once)."""
+    if not jax.config.jax_compilation_cache_dir:
+        path = tempfile.mkdtemp(prefix="agent_mpo_tests_jax_cache_")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return jax.config.jax_compilation_cache_dir
+
+
+CACHE = compilation_cache_dir()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def warm_update():
+    """Compiles the smoke preset's update once (a cache hit if another test did)."""
+    networks = Networks(SMOKE, 5)
+    state = jax.eval_shape(lambda k: init_state(networks, k), jax.random.PRNGKey(0))
+    t, b = SMOKE.unroll_length, SMOKE.batch_size
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, np.float32)
+    batch = {"lidar": f32(t, b, 14, 14, 9), "prev_reward": f32(t, b), "avatar": f32(t, b, 3),
+             "avatar_visible": f32(t, b), "is_first": jax.ShapeDtypeStruct((t, b), np.bool_),
+             "action": f32(t, b, 5), "behaviour_log_prob": f32(t, b), "reward": f32(t, b),
+             "discount": f32(t, b)}
+    carry = (f32(b, SMOKE.core_size), f32(b, SMOKE.core_size))
+    jax.jit(make_update(networks), donate_argnums=0).lower(state, batch, carry).compile()
+
+
+def read_rows(logdir):
+    with open(os.path.join(logdir, "log.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def event_tags(logdir):
+    """Scalar tags in the TensorBoard event files (TFRecord framing, Event protos)."""
+    from tensorboardX.proto import event_pb2
+    tags = set()
+    files = sorted(pathlib.Path(logdir).glob("events.out.tfevents.*"))
+    for path in files:
+        data = path.read_bytes()
+        offset = 0
+        while offset + 12 <= len(data):
+            (length,) = struct.unpack("<Q", data[offset:offset + 8])
+            record = data[offset + 12:offset + 12 + length]
+            offset += 12 + length + 4
+            event = event_pb2.Event.FromString(record)
+            tags |= {v.tag for v in event.summary.value}
+    return files, tags
+
+
+def final_checkpoint(logdir):
+    template = jax.eval_shape(lambda k: init_state(Networks(SMOKE, 5), k),
+                              jax.random.PRNGKey(0))
+    found = checkpoint.load_latest(str(logdir), template)
+    assert found is not None
+    return found  # path, state, config, counters
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One short training run of the smoke preset; (logdir, its log rows, checkpoint)."""
+    logdir = tmp_path_factory.mktemp("medal_smoke")
+    start = time.time()
+    rc = run.main(["--preset", "smoke", "--steps", "1500", "--logdir", str(logdir),
+                   "--log-every", "0.5", "--seed", "3"])
+    assert rc == 0
+    return logdir, read_rows(logdir), final_checkpoint(logdir), time.time() - start
+
+
+def test_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit) as info:
+        run.main(["--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--preset", "--steps", "--logdir", "--task", "--seed", "--ablation",
+                   "--log-every", "--checkpoint-every"):
+        assert option in text, option
+    for choice in ("smoke", "cpu", "paper", "MEDAL", "M----"):
+        assert choice in text
+    with pytest.raises(SystemExit) as info:
+        run.parse_args(["--ablation", "XYZ"])
+    assert info.value.code != 0
+
+
+def test_training_run_writes_logs_events_and_a_checkpoint(trained):
+    logdir, rows, (path, state, config, counters), _ = trained
+    assert rows, "no log rows"
+    for row in rows:
+        assert {"env_steps", "learner_steps", "episodes", "score", "steps_per_second"} <= set(row)
+    steps = [row["env_steps"] for row in rows]
+    assert steps == sorted(steps) and 0 < steps[-1] <= 1500
+    assert counters["env_steps"] == 1500  # --steps is exact
+    assert counters["episodes"] == 15     # the smoke task's episodes are 100 steps long
+    # The learner ran: losses were logged and are finite.
+    learned = [row for row in rows if METRIC_KEYS <= set(row)]
+    assert learned, "the learner never reported: raise --steps"
+    for row in learned:
+        assert all(np.isfinite(row[k]) for k in METRIC_KEYS)
+    assert any(np.isfinite(row["score"]) for row in rows)
+    assert int(state.steps) >= learned[-1]["learner_steps"] > 0
+    assert config == SMOKE.replace(ablation="MEDAL")
+    assert MPOConfig.from_json(json.loads((logdir / "config.json").read_text())) == config
+    files, tags = event_tags(logdir)
+    assert files and {"score", "critic_loss", "policy_loss", "learner_steps"} <= tags
+
+
+def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
+    logdir, rows, (_, state, _, counters), _ = trained
+    first_learner_steps = int(state.steps)
+    capsys.readouterr()
+    rc = run.main(["--preset", "smoke", "--steps", "2500", "--logdir", str(logdir),
+                   "--log-every", "0.5", "--seed", "3"])
+    assert rc == 0
+    assert "resuming from" in capsys.readouterr().out
+    new_rows = read_rows(logdir)[len(rows):]
+    assert new_rows
+    assert all(row["env_steps"] >= counters["env_steps"] for row in new_rows)
+    assert new_rows[-1]["env_steps"] > counters["env_steps"]
+    assert all(row["learner_steps"] >= first_learner_steps for row in new_rows)
+    assert all(row["episodes"] >= counters["episodes"] for row in new_rows)
+    _, state2, _, counters2 = final_checkpoint(logdir)
+    assert counters2["env_steps"] == 2500 and counters2["episodes"] == 25
+    assert int(state2.steps) > first_learner_steps
+    # Running again to an already reached budget does no more steps.
+    rc = run.main(["--preset", "smoke", "--steps", "2000", "--logdir", str(logdir),
+                   "--log-every", "0.5"])
+    assert rc == 0
+    assert final_checkpoint(logdir)[3]["env_steps"] == 2500
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    logdir = tmp_path / "interrupted"
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": CACHE,
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", "MUJOCO_GL": "osmesa"}
+    process = subprocess.Popen(
+        [sys.executable, "agent_mpo/run.py", "--preset", "smoke", "--steps", "1000000",
+         "--logdir", str(logdir), "--log-every", "0.5", "--checkpoint-every", "1000"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # Wait until training is under way (the learner has reported), then press Ctrl-C.
+        deadline = time.time() + 60
+        while time.time() < deadline and process.poll() is None:
+            log = logdir / "log.jsonl"
+            if log.exists() and any(row.get("learner_steps", 0) > 0 for row in read_rows(logdir)):
+                break
+            time.sleep(0.25)
+        assert process.poll() is None, process.communicate()
+        assert not checkpoint.list_checkpoints(str(logdir))  # none before the interrupt
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, err[-3000:]
+    assert "interrupted" in out and "Traceback" not in err
+    _, state, _, counters = final_checkpoint(logdir)
+    assert counters["env_steps"] >= read_rows(logdir)[-1]["env_steps"] > 0
+    assert int(state.steps) > 0
+
+
+# ------------------------------------------------------------ 9. evaluation actors
+def _episode(actor, seed, length=40, observations=None):
+    """Plays one episode; returns its observations and the actions taken."""
+    from goalcycle_suite import suite
+    env = suite.load("goalcycle", SMOKE.task,
+                     task_kwargs={"random": seed, **SMOKE.task_kwargs(), "episode_length": length})
+    timestep = env.reset()
+    actor.observe_first(timestep)
+    seen, actions = [], []
+    while not timestep.last():
+        observation = timestep.observation if observations is None else observations[len(seen)]
+        seen.append(observation)
+        action = actor.select_action(observation)
+        assert action.shape == (5,) and np.all(np.abs(action) <= 1)
+        actions.append(action)
+        timestep = env.step(action)
+        actor.observe(action, timestep)
+    env.close()
+    return seen, np.stack(actions)
+
+
+def test_load_actor_is_deterministic_and_uses_the_trained_parameters(trained):
+    logdir, _, (path, state, _, _), _ = trained
+    networks, params = agent_mpo.load_params(str(logdir))
+    newest = final_checkpoint(logdir)[1]
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(newest.params)):
+        np.testing.assert_array_equal(a, b)
+    actor = agent_mpo.load_actor(str(logdir))
+    observations, actions = _episode(actor, seed=5)
+    # The same observations give the same actions, again and from another loaded actor.
+    _, again = _episode(actor, seed=5, observations=observations)
+    np.testing.assert_array_equal(actions, again)
+    other = agent_mpo.load_actor(checkpoint.list_checkpoints(str(logdir))[-1])
+    _, replayed = _episode(other, seed=99, observations=observations)
+    np.testing.assert_array_equal(actions, replayed)
+    # Sampling (deterministic=False) is a different policy from the mean.
+    sampling = agent_mpo.load_actor(str(logdir), deterministic=False, seed=1)
+    _, sampled = _episode(sampling, seed=5, observations=observations)
+    assert not np.allclose(actions, sampled)
+
+
+def test_actor_factory_works_with_measure_ct(trained):
+    from goalcycle_suite.metrics import measure_ct
+    logdir = trained[0]
+    make_actor = agent_mpo.actor_factory(str(logdir))
+    result = measure_ct(make_actor, task="four_goals", seeds=[0],
+                        task_kwargs={"episode_length": 100, "world_size": 16.0})
+    assert len(result.per_seed) == 1
+    assert result.expert > 0 and np.isfinite(result.ct)
+    for value in (result.full, result.solo, result.half):
+        assert value >= 0
+    # Actors from one factory share the compiled step but not their state.
+    a, b = make_actor(None), make_actor(None)
+    observations, actions = _episode(a, seed=2, length=20)
+    _, actions_b = _episode(b, seed=2, length=20, observations=observations)
+    np.testing.assert_array_equal(actions, actions_b)
