@@ -179,3 +179,18 @@ class Learner:
     @property
     def steps(self) -> int:
         return self._steps
+
+    def save(self, directory: str, counters: dict | None = None) -> str:
+        """Checkpoints the whole training state (see checkpoint.py); returns the file."""
+        from agent_mpo import checkpoint
+        return checkpoint.save(directory, jax.device_get(self.state), self.networks.config,
+                               counters or {})
+
+    def restore(self, path: str) -> dict:
+        """Loads a checkpoint file into this learner; returns its counters."""
+        from agent_mpo import checkpoint
+        self.state, _, counters = checkpoint.load(path, jax.device_get(self.state))
+        self.state = jax.device_put(self.state)
+        self._steps = int(self.state.steps)
+        self.publish()
+        return counters

@@ -206,3 +206,18 @@ def test_load_params_from_a_logdir_skips_a_corrupt_newest_checkpoint(tmp_path, t
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError):
         agent_mpo.load_params(str(tmp_path / "empty"))
+
+
+def test_learner_save_and_restore(tmp_path, networks, template):
+    from agent_mpo.learner import Learner
+    from agent_mpo.replay import SequenceReplay
+    replay = SequenceReplay(4, SMOKE.unroll_length, SMOKE.core_size)
+    saved_state = random_state(template, seed=3, steps=17)
+    learner = Learner(networks, replay, state=saved_state)
+    path = learner.save(str(tmp_path), {"env_steps": 123})
+    other = Learner(networks, replay, state=init_state(networks, jax.random.PRNGKey(1)))
+    counters = other.restore(path)
+    assert counters == {"env_steps": 123}
+    assert other.steps == 17
+    assert_states_equal(jax.device_get(other.state), jax.device_get(saved_state))
+    assert_states_equal(other.get_variables(), jax.device_get(saved_state.params))
