@@ -19,7 +19,7 @@ import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Channel, DataEnd, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from goalcycle_suite import dimensions as dims
@@ -44,7 +44,8 @@ class Trajectory:
       crouched (T+1, P), last_goal (T+1, P) and goal_entered (T+1, P) (goal indices, -1
       for none).
     Per-step arrays have T rows (row t led from state t to state t + 1):
-      rewards (T,) the focal reward, player_rewards (T, P), actions (T, 5) the focal actions.
+      rewards (T,) the focal reward, player_rewards (T, P), actions (T, 5) the focal
+      actions as the task applied them (clipped to [-1, 1]), at float32 precision.
     The world and game: goal_positions (n, 3), goal_colors (n, 3), goal_radius, params
     (TaskParams), episode_seed (the 4 ints the world was drawn from, or None), orders,
     crossings. complete: the episode ran to its end; truncated: the file was cut short
@@ -97,22 +98,23 @@ class Trajectory:
         return layout
 
 
-def _frame(data: bytes, path: str) -> tuple[int, bool]:
-    """Walks the records' framing: (bytes up to the last whole record, has footer)."""
+def _frame(data: bytes, path: str) -> tuple[int, bool, bool]:
+    """Walks the records' framing: (bytes up to the last whole record, has a footer,
+    ends inside a record)."""
     pos = len(MCAP_MAGIC)
     size = len(data)
     while pos + _RECORD_HEADER.size <= size:
         opcode, length = _RECORD_HEADER.unpack_from(data, pos)
         end = pos + _RECORD_HEADER.size + length
         if end > size:
-            return pos, False
+            return pos, False, True
         if opcode == Opcode.FOOTER:
             if data[end:end + len(MCAP_MAGIC)] != MCAP_MAGIC:
                 raise RecordingError(f"{path}: corrupt MCAP file: no closing magic after "
                                      "the footer")
-            return end + len(MCAP_MAGIC), True
+            return end + len(MCAP_MAGIC), True, False
         pos = end
-    return pos, False
+    return pos, False, pos < size
 
 
 def _read_records(data: bytes, path: str):
@@ -146,7 +148,7 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
     if not data.startswith(MCAP_MAGIC):
         raise RecordingError(f"{path} is not an MCAP file (it does not begin with MCAP's "
                              "magic bytes)")
-    whole, has_footer = _frame(data, path)
+    whole, has_footer, partial = _frame(data, path)
     records = _read_records(data[:whole], path)
     if has_footer and not any(isinstance(r, DataEnd) for r in records):
         raise RecordingError(f"{path}: corrupt MCAP file: no data end record")
@@ -154,7 +156,6 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
     episode: dict[str, str] | None = None
     end: dict[str, str] | None = None
     channels: dict[int, Channel] = {}
-    schema_names: dict[int, str] = {}
     tf: dict[int, bytes] = {}
     steps: dict[int, bytes] = {}
     for record in records:
@@ -163,8 +164,6 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
                 episode = dict(record.metadata)
             elif record.name == schemas.METADATA_END:
                 end = dict(record.metadata)
-        elif isinstance(record, Schema):
-            schema_names[record.id] = record.name
         elif isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Message):
@@ -191,9 +190,11 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
             from error
     num_steps = len(rows["step"]) - 1
     if not has_footer and not allow_truncated:
+        where = (f"inside a record at byte {whole} of {len(data)}" if partial
+                 else f"after its last whole record, at byte {whole}")
         raise RecordingError(
-            f"{path} is truncated: it ends inside a record at byte {whole} of {len(data)} "
-            f"(was the recording interrupted?); its first {num_steps} steps are complete "
+            f"{path} is truncated: it ends {where}, without MCAP's footer (was the "
+            f"recording interrupted?); its first {max(num_steps, 0)} steps are complete "
             "and read_trajectory(path, allow_truncated=True) reads them")
     if num_steps < 0:
         raise RecordingError(f"{path}: the recording holds no steps")
@@ -228,7 +229,7 @@ def _step_rows(steps: dict[int, bytes], tf: dict[int, bytes], players: int) -> d
         "time": np.asarray([r["step"] for r in records], dtype=float)
         * dims.CONTROL_TIMESTEP,
         "positions": pose[:, :, :3].copy(),
-        "yaws": (yaws + np.pi) % (2 * np.pi) - np.pi,
+        "yaws": np.where(yaws >= np.pi, yaws - 2 * np.pi, yaws),  # in [-pi, pi), as recorded
         "scores": np.asarray([r["scores"] for r in records], dtype=float).reshape(-1, players),
         "visible": np.asarray([r["visible"] for r in records], dtype=bool).reshape(-1, players),
         "crouched": np.asarray([r.get("crouched", [False] * players) for r in records],
@@ -238,7 +239,9 @@ def _step_rows(steps: dict[int, bytes], tf: dict[int, bytes], players: int) -> d
         "rewards": np.asarray([r["reward"] for r in records[1:]], dtype=float),
         "player_rewards": np.asarray([r["rewards"] for r in records[1:]],
                                      dtype=float).reshape(-1, players),
-        "actions": np.asarray([r["action"] for r in records[1:]], dtype=float).reshape(-1, 5),
+        # Actions are stored at float32 precision (9 significant digits).
+        "actions": np.asarray([r["action"] for r in records[1:]], dtype=np.float32)
+        .astype(float).reshape(-1, 5),
     }
 
 

@@ -32,13 +32,12 @@ import numpy as np
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.recording import schemas
 from goalcycle_suite.recording.mcap_writer import McapWriter
-from goalcycle_suite.recording.scene import StepEncoder, time_ns, world_update
-from goalcycle_suite.tasks import geometry
+from goalcycle_suite.recording.scene import StepEncoder, world_update
 
 COMPRESSIONS = ("zstd", "lz4", "none")
 # Chunks are finished every `flush_every` steps; this cap only bounds a chunk's memory.
 _CHUNK_SIZE_CAP = 4 * 1024 * 1024
-_ZSTD_LEVEL = 3
+_ZSTD_LEVEL = 1
 
 
 def package_version() -> str:
@@ -52,7 +51,16 @@ def _json(value) -> str:
     return json.dumps(value, separators=(",", ":"))
 
 
-_dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_JSON_BOOL = {True: "true", False: "false"}
+
+
+def _state_format(players: int) -> str:
+    """%-format of the per-player fields of a /step record (schemas.STEP_SCHEMA)."""
+    def array(item: str) -> str:
+        return "[" + ",".join([item] * players) + "]"
+    return ('"rewards":' + array("%r") + ',"scores":' + array("%r") + ',"visible":'
+            + array("%s") + ',"crouched":' + array("%s") + ',"last_goal":' + array("%s")
+            + ',"goal_entered":%s,"goals_entered":' + array("%s"))
 
 
 def _layout_record(layout) -> dict:
@@ -77,31 +85,37 @@ class _EpisodeFile:
         if directory:
             os.makedirs(directory, exist_ok=True)
         self.path = path
+        snapshot = task.snapshot(physics)
+        self.num_players = len(snapshot.players)
+        self._flush_every = flush_every
+        self.steps = 0
+        self.closed = False
+        self._encoder = StepEncoder(self.num_players)
+        self._goals = np.ascontiguousarray(snapshot.goal_positions, dtype=float)
+        self._goal_r2 = float(snapshot.goal_radius) ** 2
+        self._inside = np.full(self.num_players, -1, dtype=np.int64)
+        self._scores = [0.0] * self.num_players
+        self._queue: list = []
+        self._state_format = _state_format(self.num_players)
+        self._json_goal = {None: "null", -1: "null",
+                           **{g: str(g) for g in range(len(snapshot.goal_positions))}}
         self._stream = open(path, "wb")
+        self._writer = None
         try:
             self._writer = McapWriter(self._stream, compression=compression,
                                       level=_ZSTD_LEVEL, chunk_size=_CHUNK_SIZE_CAP)
             self._writer.start(profile=schemas.PROFILE,
                                library=f"goalcycle_suite/{package_version()}")
             self._channels = self._register_channels()
+            self._write_episode_metadata(episode, task, snapshot, source, extra_metadata)
         except BaseException:
-            self._stream.close()
+            self.closed = True
+            try:
+                if self._writer is not None:
+                    self._writer.finish()
+            finally:
+                self._stream.close()
             raise
-        self._flush_every = flush_every
-        self.steps = 0
-        self.closed = False
-        snapshot = task.snapshot(physics)
-        self.num_players = len(snapshot.players)
-        self._encoder = StepEncoder(self.num_players)
-        self._goals = np.ascontiguousarray(snapshot.goal_positions, dtype=float)
-        self._goal_r2 = float(snapshot.goal_radius) ** 2
-        self._inside = np.full(self.num_players, -1, dtype=np.int64)
-        self._containing = np.full(self.num_players, -1, dtype=np.int64)
-        self._scores = [0.0] * self.num_players
-        self._queue: list = []
-        self._lidar = np.zeros((flush_every, dims.LIDAR_ROWS * dims.LIDAR_COLS,
-                                dims.LIDAR_CHANNELS), dtype=np.float32)
-        self._write_episode_metadata(episode, task, snapshot, source, extra_metadata)
 
     def _register_channels(self) -> dict[str, int]:
         channels = {}
@@ -111,7 +125,7 @@ class _EpisodeFile:
             if name not in schema_ids:
                 schema_ids[name] = self._writer.register_schema(
                     name=name, encoding="protobuf",
-                    data=schemas.file_descriptor_set(message_class))
+                    data=schemas.file_descriptor_set(message_class))  # cached
             channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding="protobuf", schema_id=schema_ids[name])
         step_schema = self._writer.register_schema(
@@ -158,62 +172,93 @@ class _EpisodeFile:
 
         Encoding a batch of steps in one go runs several times faster than the same work
         interleaved with physics steps (the interpreter's and CPU's caches stay warm).
+        `lidar` is kept by reference until then (observations are fresh arrays).
         """
-        k = len(self._queue)
-        self._lidar[k] = lidar.reshape(self._lidar.shape[1:])
-        self._queue.append((snapshot, None if action is None else np.array(action, dtype=float),
-                            reward))
+        if action is not None:  # a copy: the caller may reuse its array
+            action = action.tolist() if isinstance(action, np.ndarray) else \
+                np.asarray(action, dtype=np.float64).tolist()
+        queue = self._queue
+        queue.append((snapshot, lidar, action, reward))
         self.steps += 1
-        if k + 1 == len(self._lidar) or self.steps == 1:
+        if len(queue) >= self._flush_every or self.steps == 1:
             self.flush()
 
     def flush(self) -> None:
-        """Encodes the queued steps, writes them as a chunk and flushes the file."""
-        if not self._queue:
+        """Encodes the queued steps, ends the chunk and has it written out."""
+        self._encode()
+        self._writer.flush()
+
+    def _encode(self) -> None:
+        """Encodes the queued steps into the open chunk."""
+        queue = self._queue
+        if not queue:
             return
+        players = [entry[0].players for entry in queue]
+        steps = [entry[0].step for entry in queue]
+        num_players = self.num_players
+        positions = np.array([p.position for ps in players for p in ps]).reshape(-1, num_players, 3)
+        yaws = np.array([p.yaw for ps in players for p in ps]).reshape(-1, num_players)
+        scores = [[p.score for p in ps] for ps in players]
+        visible = [[p.visible for p in ps] for ps in players]
+        crouched = [[p.crouched for p in ps] for ps in players]
+        last_goal = [[p.last_goal for p in ps] for ps in players]
+        # The goal each player's centre is in (-1: none); entered when it differs from
+        # the step before, as the task scores it.
+        d2 = np.square(positions[:, :, None, :] - self._goals).sum(axis=-1)
+        within = d2 < self._goal_r2
+        inside = np.where(within.any(axis=-1), within.argmax(axis=-1), -1)
+        before = np.concatenate([self._inside[None], inside[:-1]])
+        entered = np.where((inside >= 0) & (inside != before), inside, -1).tolist()
+        self._inside = inside[-1]
+        rewards = np.diff(np.array([self._scores] + scores, dtype=float), axis=0).tolist()
+        self._scores = scores[-1]
+        lidar = np.array([entry[1] for entry in queue], dtype=np.float32).reshape(
+            len(queue), -1, dims.LIDAR_CHANNELS)
+        # Actions as the task applies them (clipped to [-1, 1]), at float32 precision:
+        # 9 significant digits print a float32 exactly, and format 3x faster than repr.
+        actions = [entry[2] for entry in queue if entry[2] is not None]
+        if actions:
+            actions = np.clip(np.array(actions, dtype=np.float64), -1.0, 1.0).astype(
+                np.float32).tolist()
+            action_format = "[" + ",".join(["%.9g"] * len(actions[0])) + "]"
+            actions = iter([action_format % tuple(a) for a in actions])
+        times = np.rint(np.array(steps) * (dims.CONTROL_TIMESTEP * 1e9)).astype(np.int64).tolist()
+
         encoder = self._encoder
-        add, channels = self._writer.add_message, self._channels
+        stamps = encoder.timestamps(times)
+        transforms = encoder.transforms(stamps, positions, yaws)
+        clouds = encoder.lidar(stamps, lidar)
+        channels = self._channels
         tf_channel, scene_channel = channels[schemas.TOPIC_TF], channels[schemas.TOPIC_SCENE]
         lidar_channel, step_channel = channels[schemas.TOPIC_LIDAR], channels[schemas.TOPIC_STEP]
-        containing = self._containing
-        for k, (snapshot, action, reward) in enumerate(self._queue):
-            players = snapshot.players
-            positions = np.array([p.position for p in players])
-            yaws = [p.yaw for p in players]
-            scores = [p.score for p in players]
-            visible = [p.visible for p in players]
-            crouched = [p.crouched for p in players]
-            geometry.goals_containing(positions, self._goals, self._goal_r2, containing)
-            entered = [int(g) if g >= 0 and g != was else None
-                       for g, was in zip(containing.tolist(), self._inside.tolist())]
-            self._inside, containing = containing, self._inside
-            rewards = [s - old for s, old in zip(scores, self._scores)]
-            self._scores = scores
-            step = snapshot.step
-            t = time_ns(step)
-            add(tf_channel, t, encoder.transforms(step, positions, yaws), t)
-            scene = encoder.scene(step, scores, visible, crouched)
-            if scene is not None:
-                add(scene_channel, t, scene, t)
-            add(lidar_channel, t, encoder.lidar(step, self._lidar[k]), t)
-            if action is not None:  # as the task applies it
-                action = [min(max(a, -1.0), 1.0) for a in action.tolist()]
-            add(step_channel, t, _dumps({
-                "step": step,
-                "time": step * dims.CONTROL_TIMESTEP,
-                "reward": float(reward),
-                "rewards": rewards,
-                "scores": scores,
-                "action": action,
-                "visible": visible,
-                "crouched": crouched,
-                "last_goal": [p.last_goal for p in players],
-                "goal_entered": entered[0],
-                "goals_entered": entered,
-            }).encode(), t)
-        self._containing = containing
-        self._queue.clear()
-        self._writer.flush()  # finishes the chunk and writes it out
+        goal, boolean = self._json_goal, _JSON_BOOL
+        state_format, rest, last_state = self._state_format, "", None
+        messages = []
+        add = messages.append
+        for k, entry in enumerate(queue):
+            t = times[k]
+            add((t, tf_channel, transforms[k]))
+            # The players' part of the scene and of the /step record changes only when a
+            # player scores, enters a goal, crouches or drops out: it is encoded only then.
+            state = (rewards[k], scores[k], visible[k], crouched[k], last_goal[k], entered[k])
+            if state != last_state:
+                last_state = state
+                scene = encoder.scene(stamps[k], scores[k], visible[k], crouched[k])
+                if scene is not None:
+                    add((t, scene_channel, scene))
+                # Formatted by hand: several times faster than json.dumps. Every number
+                # is an int or a finite float, whose repr is valid JSON.
+                row = entered[k]
+                rest = state_format % (
+                    *rewards[k], *scores[k], *[boolean[v] for v in visible[k]],
+                    *[boolean[v] for v in crouched[k]], *[goal[g] for g in last_goal[k]],
+                    goal[row[0]], *[goal[g] for g in row])
+            add((t, lidar_channel, clouds[k]))
+            record = '{"step":%d,"reward":%r,"action":%s,%s}' % (
+                steps[k], float(entry[3]), "null" if entry[2] is None else next(actions), rest)
+            add((t, step_channel, record.encode()))
+        self._writer.add_batch(messages)
+        queue.clear()
 
     def close(self, reason: str, complete: bool) -> None:
         if self.closed:
@@ -227,9 +272,11 @@ class _EpisodeFile:
                 "reason": reason,
                 "final_scores": _json(list(self._scores)),
             })
-            self._writer.finish()
         finally:
-            self._stream.close()
+            try:
+                self._writer.finish()
+            finally:
+                self._stream.close()
 
 
 class _Sink:
@@ -261,7 +308,7 @@ class RecordingEnvironment(dm_env.Environment):
 
     def __init__(self, env, path_template: str, *, source: str = "synthetic",
                  metadata: Mapping[str, str] | None = None, compression: str = "zstd",
-                 flush_every: int = 60, first_episode: int = 0):
+                 flush_every: int = 150, first_episode: int = 0):
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression={compression!r} is not one of {COMPRESSIONS}")
         if int(flush_every) < 1:
@@ -285,6 +332,7 @@ class RecordingEnvironment(dm_env.Environment):
         self._finalizer = weakref.finalize(self, self._sink.close, "finalizer")
         self._paths: list[str] = []
         self._needs_reset = True
+        self._task = self._physics = None
 
     # ---- what the wrapper adds --------------------------------------------------------
 

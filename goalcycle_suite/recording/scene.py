@@ -8,7 +8,6 @@ building them with the classes each step would cost a fifth of a step.
 from __future__ import annotations
 
 import math
-import struct
 
 import numba
 import numpy as np
@@ -38,11 +37,6 @@ LIDAR_QUANTUM = 1.0 / 1024.0  # metres: hit points are rounded to ~1 mm (compres
 def time_ns(step: int) -> int:
     """Simulation time of a control step in nanoseconds (episode starts at 0)."""
     return int(round(step * dims.CONTROL_TIMESTEP * 1e9))
-
-
-def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by `yaw` about +z."""
-    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
 def _set(message, values) -> None:
@@ -193,51 +187,48 @@ def world_update(layout) -> bytes:
 # protobuf decoder (Foxglove's included) reads them as the protobuf classes would.
 
 
+_LENGTH = [bytes([n]) for n in range(128)]  # one-byte varints
+
+
 def _field(number: int, payload: bytes) -> bytes:
     """A length-delimited field (sub-message, string or bytes)."""
     return _varint((number << 3) | 2) + _varint(len(payload)) + payload
 
 
-def _timestamp_field(ns: int) -> bytes:
-    """Field 1 (`timestamp`, a google.protobuf.Timestamp) of SceneEntity, FrameTransform
-    and PointCloud."""
-    seconds, nanos = divmod(ns, 1_000_000_000)
-    payload = b""
-    if seconds:
-        payload += b"\x08" + _varint(seconds)
-    if nanos:
-        payload += b"\x10" + _varint(nanos)
-    return _field(1, payload)
-
-
-# translation (field 4, Vector3) and rotation (field 5, Quaternion) of a FrameTransform.
-_POSE_FIELDS = struct.Struct("<BBBdBdBdBBBdBdBdBd")
-
-
-def _pose_fields(x: float, y: float, z: float, qz: float, qw: float) -> bytes:
-    return _POSE_FIELDS.pack(0x22, 27, 0x09, x, 0x11, y, 0x19, z,
-                             0x2A, 36, 0x09, 0.0, 0x11, 0.0, 0x19, qz, 0x21, qw)
-
-
 @numba.njit(cache=True)
-def _lidar_points(lidar, directions, class_rgba, view, quantum, xyz, rgba):
-    """Writes each ray hit's point (avatar frame) and class colour; returns the count."""
-    n = 0
-    for i in range(lidar.shape[0]):
-        cls = -1
-        for c in range(5):
-            if lidar[i, c] > 0.5:
-                cls = c
-                break
-        if cls < 0:
-            continue
-        d = lidar[i, 5] * view
-        for k in range(3):
-            xyz[n, k] = np.round(directions[i, k] * d / quantum) * quantum
-        for k in range(4):
-            rgba[n, 12 + k] = class_rgba[cls, k]
-        n += 1
-    return n
+def _lidar_points(lidar, directions, class_rgba, view, quantum, xyz, rgba, counts):
+    """For each step b of a batch: writes the ray hits' points (avatar frame, metres,
+    rounded to `quantum`) and class colours into row b, and their count into counts[b]."""
+    for b in range(lidar.shape[0]):
+        n = 0
+        for i in range(lidar.shape[1]):
+            cls = -1
+            for c in range(5):
+                if lidar[b, i, c] > 0.5:
+                    cls = c
+                    break
+            if cls < 0:
+                continue
+            d = lidar[b, i, 5] * view
+            for k in range(3):
+                xyz[b, n, k] = np.round(directions[i, k] * d / quantum) * quantum
+            for k in range(4):
+                rgba[b, n, 12 + k] = class_rgba[cls, k]
+            n += 1
+        counts[b] = n
+
+
+# A FrameTransform's translation (field 4, Vector3) and rotation (field 5, Quaternion),
+# 67 bytes; x and y of the rotation are explicit zeros.
+_POSE_DTYPE = np.dtype([
+    ("t4", "u1"), ("l4", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8"),
+    ("tz", "u1"), ("z", "<f8"), ("t5", "u1"), ("l5", "u1"), ("tqx", "u1"), ("qx", "<f8"),
+    ("tqy", "u1"), ("qy", "<f8"), ("tqz", "u1"), ("qz", "<f8"), ("tqw", "u1"), ("qw", "<f8")])
+_POSE_TEMPLATE = np.zeros((), dtype=_POSE_DTYPE)
+for _name, _value in [("t4", 0x22), ("l4", 27), ("tx", 0x09), ("ty", 0x11), ("tz", 0x19),
+                      ("t5", 0x2A), ("l5", 36), ("tqx", 0x09), ("tqy", 0x11), ("tqz", 0x19),
+                      ("tqw", 0x21)]:
+    _POSE_TEMPLATE[_name] = _value
 
 
 def player_frame(player: int) -> str:
@@ -286,8 +277,9 @@ class StepEncoder:
     def __init__(self, num_players: int):
         self.num_players = num_players
         self._bodies: dict[tuple, bytes] = {}
+        self._seconds_part: dict[int, bytes] = {}
+        self._nanos_part: dict[int, bytes] = {}
         self._last_state = None
-        self._timestamps: dict[int, bytes] = {}
         self._frames = [_field(2, WORLD_FRAME.encode()) + _field(3, player_frame(i).encode())
                         for i in range(num_players)]
         cloud = PointCloud(frame_id=player_frame(0), point_stride=self.POINT_STRIDE)
@@ -303,23 +295,36 @@ class StepEncoder:
         self._cloud_body = cloud.SerializeToString()  # fields 2-5
         self._directions = np.ascontiguousarray(local_ray_directions())
         self._class_rgba = np.asarray(LIDAR_CLASS_RGBA, dtype=np.uint8)
-        self._points = np.zeros((len(self._directions), 4), dtype=np.float32)
-        self._point_bytes = self._points.view(np.uint8)
+        self._points = np.zeros((0, len(self._directions), 4), dtype=np.float32)
+        self._counts = np.zeros(0, dtype=np.int64)
+        # Field 6 (data) headers for every point count.
+        self._data_heads = [b"\x32" + _varint(n * self.POINT_STRIDE)
+                            for n in range(len(self._directions) + 1)]
+        self._transform_heads: dict[int, list[bytes]] = {}
 
-    def timestamp(self, step: int) -> bytes:
-        stamp = self._timestamps.get(step)
-        if stamp is None:
-            stamp = self._timestamps[step] = _timestamp_field(time_ns(step))
-        return stamp
+    def timestamps(self, times_ns) -> list[bytes]:
+        """The `timestamp` field (field 1) of SceneEntity, FrameTransform and PointCloud
+        for each time (cached: the nanoseconds of control steps repeat every second)."""
+        seconds_part, nanos_part = self._seconds_part, self._nanos_part
+        out = []
+        for t in times_ns:
+            seconds, nanos = divmod(t, 1_000_000_000)
+            a = seconds_part.get(seconds)
+            if a is None:
+                a = seconds_part[seconds] = b"\x08" + _varint(seconds) if seconds else b""
+            b = nanos_part.get(nanos)
+            if b is None:
+                b = nanos_part[nanos] = b"\x10" + _varint(nanos) if nanos else b""
+            out.append(b"\x0a" + _LENGTH[len(a) + len(b)] + a + b)
+        return out
 
-    def scene(self, step: int, scores, visible, crouched) -> bytes | None:
+    def scene(self, stamp: bytes, scores, visible, crouched) -> bytes | None:
         """The players' entities, or None when none of them changed since the last call
         (the frame-locked entities follow /tf meanwhile)."""
         state = (scores, visible, crouched)
         if state == self._last_state:
             return None
         self._last_state = state
-        stamp = self.timestamp(step)
         out = []
         for i in range(self.num_players):
             key = (i, scores[i], visible[i], crouched[i])
@@ -330,20 +335,41 @@ class StepEncoder:
             out.append(_field(2, stamp + body))
         return b"".join(out)
 
-    def transforms(self, step: int, positions, yaws) -> bytes:
-        stamp = self.timestamp(step)
+    def transforms(self, stamps, positions: np.ndarray, yaws: np.ndarray) -> list[bytes]:
+        """Each step's FrameTransforms: `stamps` from `timestamps`, `positions` (B, P, 3),
+        `yaws` (B, P)."""
+        rows = np.empty(yaws.shape, dtype=_POSE_DTYPE)
+        rows[...] = _POSE_TEMPLATE
+        rows["x"], rows["y"], rows["z"] = positions[..., 0], positions[..., 1], positions[..., 2]
+        rows["qz"], rows["qw"] = np.sin(0.5 * yaws), np.cos(0.5 * yaws)
+        raw = rows.tobytes()
+        size = _POSE_DTYPE.itemsize
+        step_size = size * self.num_players
+        frames = self._frames
+        heads = self._transform_heads
         out = []
-        for i in range(self.num_players):
-            x, y, z = positions[i]
-            half = 0.5 * yaws[i]
-            transform = stamp + self._frames[i] + _pose_fields(x, y, z, math.sin(half),
-                                                               math.cos(half))
-            out.append(_field(1, transform))
-        return b"".join(out)
+        for k, stamp in enumerate(stamps):
+            head = heads.get(len(stamp))
+            if head is None:
+                head = heads[len(stamp)] = [
+                    b"\x0a" + _varint(len(stamp) + len(f) + size) for f in frames]
+            offset = k * step_size
+            out.append(b"".join([part for i, (h, f) in enumerate(zip(head, frames))
+                                 for part in (h, stamp, f, raw[offset + i * size:
+                                                               offset + (i + 1) * size])]))
+        return out
 
-    def lidar(self, step: int, lidar: np.ndarray) -> bytes:
-        """`lidar` is the (196, 9) float32 reading."""
-        n = _lidar_points(lidar, self._directions, self._class_rgba, dims.VIEW_DISTANCE,
-                          LIDAR_QUANTUM, self._points, self._point_bytes)
-        return (self.timestamp(step) + self._cloud_body
-                + _field(6, self._point_bytes[:n].tobytes()))
+    def lidar(self, stamps, lidar: np.ndarray) -> list[bytes]:
+        """Each step's PointCloud; `lidar` is (B, 196, 9) float32."""
+        batch = len(lidar)
+        if len(self._points) < batch:
+            self._points = np.zeros((batch, lidar.shape[1], 4), dtype=np.float32)
+            self._counts = np.zeros(batch, dtype=np.int64)
+        points, counts = self._points[:batch], self._counts[:batch]
+        _lidar_points(lidar, self._directions, self._class_rgba, dims.VIEW_DISTANCE,
+                      LIDAR_QUANTUM, points, points.view(np.uint8), counts)
+        raw = memoryview(points).cast("B")  # sliced without copying the whole batch
+        row = points.shape[1] * self.POINT_STRIDE
+        body, heads = self._cloud_body, self._data_heads
+        return [b"".join((stamp, body, heads[n], raw[k * row:k * row + n * self.POINT_STRIDE]))
+                for k, (stamp, n) in enumerate(zip(stamps, counts.tolist()))]

@@ -21,6 +21,7 @@ and "goalcycle.episode_end" (written when the file is closed: steps, why, final 
 
 from __future__ import annotations
 
+import functools
 import json
 
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
@@ -66,7 +67,6 @@ STEP_SCHEMA = {
     "type": "object",
     "properties": {
         "step": {"type": "integer", "description": "control steps since the episode began"},
-        "time": {"type": "number", "description": "simulation time, seconds"},
         "reward": {"type": "number", "description": "the focal player's reward for this step"},
         "rewards": {"type": "array", "items": {"type": "number"},
                     "description": "each player's reward for this step (score differences)"},
@@ -86,6 +86,7 @@ STEP_SCHEMA = {
 }
 
 
+@functools.lru_cache(maxsize=None)
 def file_descriptor_set(message_class) -> bytes:
     """The serialized FileDescriptorSet of a message type and its imports (MCAP's
     "protobuf" schema encoding), dependencies first."""

@@ -88,9 +88,14 @@ class GoalCycleTask(composer.Task):
         self._layout: WorldLayout | None = None
         self._fixed_layout: WorldLayout | None = None
         self.episode_seed: tuple[int, ...] | None = None
+        self._fixed_seed: tuple[int, ...] | None = None
+        self._snapshot_key = None
+        self._snapshot_cache: Snapshot | None = None
+        self._state_version = 0
         if trajectory is not None:  # the recorded world, rebuilt from its seed
+            self._fixed_seed = tuple(int(x) for x in trajectory.episode_seed)
             self._fixed_layout = sample_layout(
-                params, np.random.default_rng(list(trajectory.episode_seed)), self.num_players)
+                params, np.random.default_rng(list(self._fixed_seed)), self.num_players)
         self._lidar_buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
                                       dtype=np.float32)
         self._task_observables = {
@@ -160,8 +165,12 @@ class GoalCycleTask(composer.Task):
         self._avatar_obs = np.zeros(3, dtype=np.float32)
         self._avatar_seen = False
 
-    def use_layout(self, layout: WorldLayout | None) -> None:
-        """Plays every following episode in `layout` (hand-built scenes, probes); None undoes it."""
+    def use_layout(self, layout: WorldLayout | None, seed: tuple[int, ...] | None = None) -> None:
+        """Plays every following episode in `layout` (hand-built scenes, probes); None undoes it.
+
+        `seed`: the seed `layout` was drawn from, if it was (recordings store it); a
+        hand-built layout has none, and episodes then record `episode_seed` None.
+        """
         if layout is not None:
             if layout.params.world_size != self._params.world_size or \
                     layout.params.num_goals != self._params.num_goals:
@@ -170,12 +179,18 @@ class GoalCycleTask(composer.Task):
                 raise ValueError(f"layout has {len(layout.spawn_positions)} spawn points; "
                                  f"the task has {self.num_players} players")
         self._fixed_layout = layout
+        self._fixed_seed = None if layout is None or seed is None else tuple(int(x) for x in seed)
 
     def initialize_episode(self, physics, random_state):
+        self._state_version += 1  # a new episode: no snapshot of the last one stays valid
         seed = random_state.randint(0, 2**31 - 1, size=4)
-        # sample_layout(params, default_rng(list(episode_seed)), players) rebuilds this world.
-        self.episode_seed = tuple(int(x) for x in seed)
         rng = np.random.default_rng(seed)
+        # sample_layout(params, default_rng(list(episode_seed)), players) rebuilds this world;
+        # a fixed layout has the seed it was drawn from, or None when it was built by hand.
+        if self._fixed_layout is None:
+            self.episode_seed = tuple(int(x) for x in seed)
+        else:
+            self.episode_seed = self._fixed_seed
         layout = self._fixed_layout or sample_layout(self._params, rng, self.num_players)
         self._layout = layout
         model, data = physics.model.ptr, physics.data.ptr
@@ -190,6 +205,7 @@ class GoalCycleTask(composer.Task):
             data.qpos[h.qpos[3]] = yaw
             data.qvel[h.qvel] = 0.0
             data.ctrl[h.ctrl] = 0.0
+        self._state_version += 1
         self._game_states = [game.PlayerGameState() for _ in self._avatars]
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
@@ -210,6 +226,7 @@ class GoalCycleTask(composer.Task):
         self._kinematic = [i for i, c in enumerate(self._coplayers, start=1) if c.kinematic]
         if self._kinematic:
             self._place_kinematic(physics)
+        self._state_version += 1
 
     def before_step(self, physics, action, random_state):
         action = validate_action(action)
@@ -222,6 +239,7 @@ class GoalCycleTask(composer.Task):
         for h, state, a in zip(self._handles, self._states, actions):
             if a is not None:
                 apply_action(model, data, h, state, a)
+        self._state_version += 1
 
     def after_step(self, physics, random_state):
         model, data = physics.model.ptr, physics.data.ptr
@@ -236,6 +254,7 @@ class GoalCycleTask(composer.Task):
             if visible != self._states[1].visible:
                 self._set_coplayers_visible(model, visible)
         self._update_avatar_sensor(data)
+        self._state_version += 1
 
     def get_reward(self, physics):
         return self._focal_reward
@@ -273,6 +292,7 @@ class GoalCycleTask(composer.Task):
             data.qpos[h.qpos[3]] = yaw
             data.qvel[h.qvel] = 0.0
             data.ctrl[h.ctrl] = 0.0
+        self._state_version += 1
 
     def _set_coplayers_visible(self, model, visible: bool) -> None:
         for i, (h, state) in enumerate(zip(self._handles[1:], self._states[1:])):
@@ -316,8 +336,16 @@ class GoalCycleTask(composer.Task):
     # ---- tools ------------------------------------------------------------------------
 
     def snapshot(self, physics) -> Snapshot:
-        """A frozen record of the current state; see `goalcycle_suite.snapshot.Snapshot`."""
+        """A frozen record of the current state; see `goalcycle_suite.snapshot.Snapshot`.
+
+        Built once per state: co-players, recorders and tools that ask again between two
+        changes get the same (immutable) record.
+        """
         qpos = physics.data.qpos
+        # The version covers the task's own state; qpos covers edits from outside.
+        key = (self._state_version, qpos.tobytes())
+        if key == self._snapshot_key:
+            return self._snapshot_cache
         players = tuple(
             PlayerSnapshot(position=read_only(qpos[h.qpos[:3]]),
                            yaw=float((qpos[h.qpos[3]] + np.pi) % (2 * np.pi) - np.pi),
@@ -325,7 +353,10 @@ class GoalCycleTask(composer.Task):
                            last_goal=self._game_states[i].last_goal, crouched=state.crouched)
             for i, (h, state) in enumerate(zip(self._handles, self._states)))
         layout = self._layout
-        return Snapshot(goal_positions=self._goal_positions_ro, goal_colors=self._goal_colors_ro,
-                        goal_radius=layout.goal_radius, orders=layout.orders,
-                        crossings=layout.crossings, world_size=self._params.world_size,
-                        step=self._step_count, players=players, layout=layout)
+        self._snapshot_cache = Snapshot(
+            goal_positions=self._goal_positions_ro, goal_colors=self._goal_colors_ro,
+            goal_radius=layout.goal_radius, orders=layout.orders, crossings=layout.crossings,
+            world_size=self._params.world_size, step=self._step_count, players=players,
+            layout=layout)
+        self._snapshot_key = key
+        return self._snapshot_cache
