@@ -15,12 +15,10 @@ One `step()` samples a batch of sequences and runs one jit-compiled update:
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from agent_mpo import losses

@@ -32,7 +32,7 @@ import numpy as np
 import tqdm
 
 from agent_mpo import checkpoint
-from agent_mpo.actor import Actor, make_policy_step
+from agent_mpo.actor import Actor
 from agent_mpo.config import ABLATIONS, PRESETS, MPOConfig, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
-from goalcycle_suite.arenas.goalcycle_arena import CLASS_NONE, CLASS_TERRAIN, GROUP_SENSED, GROUP_TERRAIN
+from goalcycle_suite.arenas.goalcycle_arena import GROUP_SENSED, GROUP_TERRAIN
 
 NUM_RAYS = dims.LIDAR_ROWS * dims.LIDAR_COLS
 ALTITUDES = np.radians(np.linspace(-90.0, 90.0, dims.LIDAR_ROWS))

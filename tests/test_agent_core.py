@@ -8,10 +8,7 @@ state (see `_learner`), and compiled executables go to a per-session persistent 
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
-import shutil
-import tempfile
 
 import dm_env
 import jax
@@ -25,19 +22,11 @@ from agent_mpo.config import ABLATIONS, PRESETS, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks, embed_action
 from agent_mpo.replay import FIELDS, SequenceAdder, SequenceReplay
+from jax_cache import compilation_cache_dir
 
 jax.config.update("jax_platform_name", "cpu")
 
 
-def compilation_cache_dir() -> str:
-    """Turns on JAX's persistent compilation cache for this session (once): the smoke
-    preset's update, compiled here, is a cache hit for test_agent_run.py's runs."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="agent_mpo_tests_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return jax.config.jax_compilation_cache_dir
 
 
 compilation_cache_dir()

@@ -18,9 +18,6 @@ this test; without the stop-gradient the same variant reached ~8.5-9 of 10).
 
 from __future__ import annotations
 
-import atexit
-import shutil
-import tempfile
 
 import dm_env
 import jax
@@ -32,6 +29,7 @@ from agent_mpo.config import get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
 from agent_mpo.replay import SequenceAdder, SequenceReplay
+from jax_cache import compilation_cache_dir
 
 jax.config.update("jax_platform_name", "cpu")
 
@@ -41,14 +39,6 @@ INITIAL_RETURN = 2.94   # the initial policy's expected return (see above)
 THRESHOLD = 6.0
 
 
-def compilation_cache_dir() -> str:
-    """Turns on JAX's persistent compilation cache for this session (once)."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="agent_mpo_tests_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return jax.config.jax_compilation_cache_dir
 
 
 compilation_cache_dir()

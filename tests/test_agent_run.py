@@ -8,16 +8,13 @@ subprocess shares.
 
 from __future__ import annotations
 
-import atexit
 import json
 import os
 import pathlib
-import shutil
 import signal
 import struct
 import subprocess
 import sys
-import tempfile
 import time
 
 import jax
@@ -29,20 +26,13 @@ from agent_mpo import checkpoint, run
 from agent_mpo.config import MPOConfig, get_config
 from agent_mpo.learner import init_state, make_update
 from agent_mpo.networks import Networks
+from jax_cache import compilation_cache_dir
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = get_config("smoke")
 METRIC_KEYS = {"critic_loss", "policy_loss", "attention_loss"}
 
 
-def compilation_cache_dir() -> str:
-    """Turns on JAX's persistent compilation cache for this session (once)."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="agent_mpo_tests_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return jax.config.jax_compilation_cache_dir
 
 
 CACHE = compilation_cache_dir()

@@ -1,6 +1,5 @@
 """The CT metric: the paper's formula, and the reference policies' places on its scale."""
 
-import numpy as np
 import pytest
 
 from goalcycle_suite import metrics

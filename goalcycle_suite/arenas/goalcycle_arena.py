@@ -9,7 +9,7 @@ episode does not use are parked out of sight with collisions and sensing disable
 from __future__ import annotations
 
 import numpy as np
-from dm_control import composer, mjcf
+from dm_control import composer
 from dm_control.mujoco.wrapper.mjbindings import mjlib
 
 from goalcycle_suite import dimensions as dims
@@ -28,11 +28,12 @@ WORLD_BITS = 1
 AVATAR_BITS = 2
 
 _PARKED_Z = -1000.0
-_TERRAIN_RGBA = (0.45, 0.55, 0.35, 1.0)
-_PILLAR_RGBA = (0.45, 0.33, 0.22, 1.0)
-_LOG_RGBA = (0.55, 0.40, 0.25, 1.0)
-_RAISED_LOG_RGBA = (0.35, 0.25, 0.15, 1.0)
-_BARRIER_RGBA = (0.7, 0.8, 1.0, 0.25)
+# Colours, shared with the recordings' scenes.
+TERRAIN_RGBA = (0.45, 0.55, 0.35, 1.0)
+PILLAR_RGBA = (0.45, 0.33, 0.22, 1.0)
+LOG_RGBA = (0.55, 0.40, 0.25, 1.0)
+RAISED_LOG_RGBA = (0.35, 0.25, 0.15, 1.0)
+BARRIER_RGBA = (0.7, 0.8, 1.0, 0.25)
 GOAL_ALPHA = 0.6
 
 # Object classes reported by the LIDAR, in channel order.
@@ -102,15 +103,15 @@ class GoalCycleArena(composer.Arena):
         for i, (x, y, sx, sy) in enumerate([(half + t, 0, t, half + 2 * t), (-half - t, 0, t, half + 2 * t),
                                             (0, half + t, half + 2 * t, t), (0, -half - t, half + 2 * t, t)]):
             wb.add("geom", name=f"barrier_{i}", type="box", pos=(x, y, zc), size=(sx, sy, zh),
-                   rgba=_BARRIER_RGBA, group=GROUP_UNSENSED)
+                   rgba=BARRIER_RGBA, group=GROUP_UNSENSED)
 
         self.pillars = [
             wb.add("geom", name=f"pillar_{i}", type="cylinder", size=(0.5, 1.0),
-                   pos=(0, 0, _PARKED_Z), rgba=_PILLAR_RGBA, group=GROUP_HIDDEN)
+                   pos=(0, 0, _PARKED_Z), rgba=PILLAR_RGBA, group=GROUP_HIDDEN)
             for i in range(obstacle_capacity(params.vertical_obstacle_density, w))]
         self.logs = [
             wb.add("geom", name=f"log_{i}", type="capsule", size=(dims.LOG_RADIUS, 1.0),
-                   pos=(0, 0, _PARKED_Z), zaxis=(1, 0, 0), rgba=_LOG_RGBA, group=GROUP_HIDDEN)
+                   pos=(0, 0, _PARKED_Z), zaxis=(1, 0, 0), rgba=LOG_RGBA, group=GROUP_HIDDEN)
             for i in range(obstacle_capacity(params.horizontal_obstacle_density, w))]
         self.goals = [
             wb.add("geom", name=f"goal_{i}", type="sphere", size=(params.goal_radius,),
@@ -156,7 +157,7 @@ class GoalCycleArena(composer.Arena):
                 x, y, ground, radius = layout.pillars[i]
                 z = ground - dims.PILLAR_BURY + half_pillar
                 self._place(model, gid, (x, y, z), (1, 0, 0, 0), (radius, half_pillar),
-                            _cylinder_bounds(radius, half_pillar), _PILLAR_RGBA)
+                            _cylinder_bounds(radius, half_pillar), PILLAR_RGBA)
             else:
                 self._park(model, gid)
         for i, geom in enumerate(self.logs):
@@ -170,7 +171,7 @@ class GoalCycleArena(composer.Arena):
                 radius = dims.log_radius(bool(raised))
                 size = (radius, max(half_length - radius, 0.05))
                 self._place(model, gid, (x, y, z), quat, size, _capsule_bounds(*size),
-                            _RAISED_LOG_RGBA if raised else _LOG_RGBA)
+                            RAISED_LOG_RGBA if raised else LOG_RGBA)
             else:
                 self._park(model, gid)
         colors = layout.goal_colors

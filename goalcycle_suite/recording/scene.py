@@ -17,17 +17,14 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from goalcycle_suite import dimensions as dims
+from goalcycle_suite.arenas.goalcycle_arena import (
+    BARRIER_RGBA, LOG_RGBA, PILLAR_RGBA, RAISED_LOG_RGBA, TERRAIN_RGBA)
 from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA
 from goalcycle_suite.lidar import local_ray_directions
 from goalcycle_suite.recording.schemas import LIDAR_CLASS_RGBA, WORLD_FRAME
 
 TERRAIN_LOW_RGBA = (0.30, 0.45, 0.25, 1.0)
 TERRAIN_HIGH_RGBA = (0.70, 0.65, 0.45, 1.0)
-FLAT_TERRAIN_RGBA = (0.45, 0.55, 0.35, 1.0)
-BARRIER_RGBA = (0.7, 0.8, 1.0, 0.25)
-PILLAR_RGBA = (0.45, 0.33, 0.22, 1.0)
-LOG_RGBA = (0.55, 0.40, 0.25, 1.0)
-RAISED_LOG_RGBA = (0.35, 0.25, 0.15, 1.0)
 GOAL_ALPHA = 0.35
 HIDDEN_ALPHA = 0.2
 TEXT_RGBA = (1.0, 1.0, 1.0, 1.0)
@@ -125,7 +122,7 @@ def world_update(layout) -> bytes:
         cube = terrain.cubes.add()
         _set_pose(cube.pose, (0.0, 0.0, -0.05))
         _set(cube.size, (w, w, 0.1))
-        _set_color(cube.color, FLAT_TERRAIN_RGBA)
+        _set_color(cube.color, TERRAIN_RGBA)
     else:
         tri = terrain.triangles.add()
         tri.MergeFromString(terrain_mesh_bytes(layout.terrain))

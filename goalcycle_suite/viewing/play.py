@@ -1,0 +1,450 @@
+"""Human play: a person drives the focal avatar from the keyboard, recorded to MCAP.
+
+    python -m goalcycle_suite.viewing.play --task four_goals --record runs/me.mcap
+    python -m goalcycle_suite.viewing.play --probe empty_4goal_c0_a \\
+        --record data/probes/empty_4goal_c0_a.mcap          # replace a synthetic demo
+    python -m goalcycle_suite.viewing.play --task five_goals --coplayer bot
+    python -m goalcycle_suite.viewing.play --task five_goals \\
+        --agent agent_mpo:load_actor --agent-path runs/medal_cpu_four_goals
+
+Keys (the paper's discretised actions, -1, 0 or +1 per dimension; both keys of a pair
+cancel): W / S forward / back, A / D strafe left / right, Left / Right arrows turn,
+Up / Down arrows look up / down, Space jump, C or Ctrl crouch (held), Escape quits.
+
+The window (GLFW, drawn by MuJoCo) shows the first-person view beside the third-person
+follow view, with the step, the time left and every player's score. The game runs at
+its real rate (30 steps per second). The episode is recorded with `source="human"`;
+`--record PATH` writes exactly PATH (a path with an `{episode}` field records every
+episode to its own file).
+
+The loop is built around an injectable `KeySource` (`GlfwKeys` for the window,
+`ScriptedKeys` for tests and scripted sessions) and an optional display, so it runs
+headless: `PlaySession(env, ScriptedKeys([...]), display=None, realtime=False)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import shutil
+import sys
+import tempfile
+import time
+from typing import Iterable, Protocol, Sequence
+
+import dm_env
+import numpy as np
+
+from goalcycle_suite import dimensions as dims
+from goalcycle_suite.coplayers import CoPlayer
+
+# action index -> (keys for +1, keys for -1)
+KEYMAP: dict[int, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    0: (("w",), ("s",)),                      # forward / back
+    1: (("a",), ("d",)),                      # strafe left / right
+    2: (("left",), ("right",)),               # turn left (counter-clockwise) / right
+    3: (("up",), ("down",)),                  # look up / down
+    4: (("space",), ("c", "left_control", "right_control")),  # jump / crouch
+}
+QUIT_KEYS = ("escape",)
+HELP = ("W/S move  A/D strafe  arrows turn and look  Space jump  C/Ctrl crouch  Esc quit")
+
+
+def keys_to_action(keys: Iterable[str]) -> np.ndarray:
+    """The (5,) action in {-1, 0, +1} for a set of pressed key names (lower case)."""
+    pressed = {k.lower() for k in keys}
+    action = np.zeros(5)
+    for index, (plus, minus) in KEYMAP.items():
+        action[index] = float(any(k in pressed for k in plus)) - float(
+            any(k in pressed for k in minus))
+    return action
+
+
+class KeySource(Protocol):
+    """Where key presses come from: `poll()` is called once per control step."""
+
+    def poll(self) -> set[str]:
+        """The key names held down now."""
+
+    @property
+    def closed(self) -> bool:
+        """True once the player asked to stop (window closed, Escape)."""
+
+
+class ScriptedKeys:
+    """Keys from a script: a sequence of per-step key sets, or (steps, keys) segments.
+
+        ScriptedKeys([(30, {"w"}), (10, {"w", "left"}), (5, {"space"})])
+    Once the script is spent it reports `closed`.
+    """
+
+    def __init__(self, script: Sequence):
+        steps: list[set[str]] = []
+        for item in script:
+            if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], int):
+                steps.extend({k.lower() for k in item[1]} for _ in range(item[0]))
+            else:
+                steps.append({k.lower() for k in item})
+        self._steps = steps
+        self._next = 0
+        self._spent = False
+
+    def poll(self) -> set[str]:
+        if self._next >= len(self._steps):
+            self._spent = True
+            return set(QUIT_KEYS)
+        keys = self._steps[self._next]
+        self._next += 1
+        return keys
+
+    @property
+    def closed(self) -> bool:
+        """True once a poll found the script spent."""
+        return self._spent
+
+
+class AgentCoPlayer(CoPlayer):
+    """Drives a co-player avatar with an Acme-style actor (a trained agent) from its own
+    observations: its LIDAR, its AVATAR sensor (nearest other player) and its reward.
+
+    Call `bind(env)` once the environment holding it is built.
+    """
+
+    def __init__(self, actor):
+        self.actor = actor
+        self._env = None
+
+    def bind(self, env) -> "AgentCoPlayer":
+        self._env = env
+        return self
+
+    def initialize_episode(self, snapshot, player, random_state) -> None:
+        self._first = True
+        self._score = 0.0
+        self._action = np.zeros(5)
+
+    def observation(self, snapshot, player) -> dict:
+        from goalcycle_suite.tasks import geometry
+        task, physics = self._env.task, self._env.physics
+        model, data = physics.model.ptr, physics.data.ptr
+        handles = task._handles[player]
+        buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS), np.float32)
+        task._lidar.cast(model, data, data.qpos[handles.qpos[:3]], data.qpos[handles.qpos[3]],
+                         handles.body_id, buffer)
+        others = [p.position for i, p in enumerate(snapshot.players) if i != player and p.visible]
+        avatar = np.zeros(3, dtype=np.float32)
+        if others:
+            positions = np.array([snapshot.players[player].position, *others], dtype=float)
+            geometry.nearest_egocentric(positions, float(snapshot.players[player].yaw), avatar)
+        score = snapshot.players[player].score
+        reward, self._score = score - self._score, score
+        return {"lidar": buffer.reshape(dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
+                "avatar": avatar, "avatar_visible": np.float32(bool(others)),
+                "prev_reward": np.float32(reward)}
+
+    def act(self, snapshot, player) -> np.ndarray:
+        if self._env is None:
+            raise RuntimeError("AgentCoPlayer.bind(env) was not called")
+        observation = self.observation(snapshot, player)
+        if self._first:
+            self._first = False
+            self.actor.observe_first(dm_env.restart(observation))
+        else:
+            self.actor.observe(self._action,
+                               dm_env.transition(float(observation["prev_reward"]), observation))
+        self._action = np.asarray(self.actor.select_action(observation), dtype=np.float64)
+        return self._action
+
+
+class GlfwWindow:
+    """A GLFW window in which MuJoCo draws the views; also the keyboard (`KeySource`)."""
+
+    _KEYS = None
+
+    def __init__(self, env, size=(480, 1280), title="GoalCycle3D"):
+        import glfw
+        import mujoco
+        self._glfw, self._mujoco = glfw, mujoco
+        if not glfw.init():
+            raise RuntimeError("GLFW could not start: is there a display (DISPLAY/WAYLAND)?")
+        height, width = size
+        self._window = glfw.create_window(width, height, title, None, None)
+        if not self._window:
+            glfw.terminate()
+            raise RuntimeError("GLFW could not open a window")
+        glfw.make_context_current(self._window)
+        glfw.swap_interval(0)
+        self._env = env
+        model = env.physics.model.ptr
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        self._option = mujoco.MjvOption()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self._follow = mujoco.MjvCamera()
+        self._follow.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._follow.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA,
+                                                    "focal/third_person")
+        self._eye = mujoco.MjvCamera()
+        self._pressed: set[str] = set()
+        self._codes = {name: getattr(glfw, "KEY_" + name.upper()) for name in
+                       ("w", "a", "s", "d", "left", "right", "up", "down", "space", "c",
+                        "left_control", "right_control", "escape")}
+
+    # KeySource
+    def poll(self) -> set[str]:
+        glfw = self._glfw
+        glfw.poll_events()
+        return {name for name, code in self._codes.items()
+                if glfw.get_key(self._window, code) == glfw.PRESS}
+
+    @property
+    def closed(self) -> bool:
+        return bool(self._glfw.window_should_close(self._window))
+
+    def show(self, env, lines: Sequence[str]) -> None:
+        from goalcycle_suite.viewing.video import eye_camera, focal_pitch
+        mujoco, glfw = self._mujoco, self._glfw
+        model, data = env.physics.model.ptr, env.physics.data.ptr
+        width, height = glfw.get_framebuffer_size(self._window)
+        half = width // 2
+        cameras = [eye_camera(model, data, "focal/first_person", focal_pitch(env), self._eye),
+                   self._follow]
+        for k, camera in enumerate(cameras):
+            viewport = mujoco.MjrRect(k * half, 0, half, height)
+            mujoco.mjv_updateScene(model, data, self._option, None, camera,
+                                   mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            mujoco.mjr_render(viewport, self._scene, self._context)
+        mujoco.mjr_overlay(mujoco.mjtFont.mjFONT_NORMAL, mujoco.mjtGridPos.mjGRID_TOPLEFT,
+                           mujoco.MjrRect(0, 0, width, height), "\n".join(lines), "",
+                           self._context)
+        glfw.swap_buffers(self._window)
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._context.free()
+            self._glfw.destroy_window(self._window)
+            self._glfw.terminate()
+            self._window = None
+
+
+class FrameDisplay:
+    """A headless display: renders every `every`-th step offscreen and keeps the frames."""
+
+    def __init__(self, env, size=(96, 128), cameras="first_person+follow", every: int = 1):
+        from goalcycle_suite.viewing.video import FrameRenderer
+        self._renderer = FrameRenderer(env.physics, cameras, size)
+        self.frames: list[np.ndarray] = []
+        self.lines: list[Sequence[str]] = []
+        self._every = int(every)
+
+    def show(self, env, lines: Sequence[str]) -> None:
+        from goalcycle_suite.viewing.video import focal_pitch
+        if len(self.lines) % self._every == 0:
+            self.frames.append(self._renderer.render(focal_pitch(env)))
+        self.lines.append(list(lines))
+
+    def close(self) -> None:
+        self._renderer.close()
+
+
+def status_lines(env, steps_left: int | None = None) -> list[str]:
+    snapshot = env.task.snapshot(env.physics)
+    names = ["you"] + ["co-player" if len(snapshot.players) == 2 else f"co-player {i}"
+                       for i in range(1, len(snapshot.players))]
+    scores = "   ".join(f"{n}: {p.score:+g}" + ("" if p.visible or i == 0 else " (hidden)")
+                        for i, (n, p) in enumerate(zip(names, snapshot.players)))
+    left = "" if steps_left is None else f"   {steps_left * dims.CONTROL_TIMESTEP:4.1f} s left"
+    return [f"step {snapshot.step}{left}", scores, HELP]
+
+
+class _Borrowed(dm_env.Environment):
+    """The caller's environment, lent to a recorder: closing the recorder leaves it open."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def reset(self):
+        return self._env.reset()
+
+    def step(self, action):
+        return self._env.step(action)
+
+    def observation_spec(self):
+        return self._env.observation_spec()
+
+    def action_spec(self):
+        return self._env.action_spec()
+
+    def reward_spec(self):
+        return self._env.reward_spec()
+
+    def discount_spec(self):
+        return self._env.discount_spec()
+
+    def close(self):
+        pass
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name == "_env":
+            raise AttributeError(name)
+        return getattr(self._env, name)
+
+
+class PlaySession:
+    """One episode of human play: keys -> discretised actions -> env (-> MCAP).
+
+    env: a suite environment (focal player 0 is the person). keys: a `KeySource`.
+    display: an object with show(env, lines) (`GlfwWindow`, `FrameDisplay`) or None.
+    record: an MCAP path (exact, or a template with `{episode}`) or None.
+    realtime: pace the loop at the control rate (30 steps per second).
+    """
+
+    def __init__(self, env, keys: KeySource, display=None, record: str | None = None,
+                 source: str = "human", metadata: dict | None = None, realtime: bool = True):
+        self._base_env = env
+        self.keys = keys
+        self.display = display
+        self.realtime = realtime
+        self.actions: list[np.ndarray] = []
+        self.path: str | None = None
+        self._record = None if record is None else os.fspath(record)
+        self._source = source
+        self._metadata = {"input": "keyboard", "actions": "discretised {-1,0,+1}",
+                          **(metadata or {})}
+
+    def run(self, max_steps: int | None = None) -> dict:
+        from goalcycle_suite.recording import RecordingEnvironment
+        env, tmpdir, template = self._base_env, None, None
+        if self._record is not None:
+            if "{episode" in self._record:
+                template = self._record
+            else:
+                folder = os.path.dirname(os.path.abspath(self._record))
+                os.makedirs(folder, exist_ok=True)
+                tmpdir = tempfile.mkdtemp(prefix=".play_", dir=folder)
+                template = os.path.join(tmpdir, "episode_{episode}.mcap")
+            env = RecordingEnvironment(_Borrowed(self._base_env), template, source=self._source,
+                                       metadata=self._metadata)
+        steps, quit_early = 0, False
+        try:
+            timestep = env.reset()
+            length = self._base_env.task.params.episode_length
+            tick = time.perf_counter()
+            while not timestep.last() and (max_steps is None or steps < max_steps):
+                if self.display is not None:
+                    self.display.show(self._base_env, status_lines(self._base_env,
+                                                                   length - steps))
+                pressed = self.keys.poll()
+                if self.keys.closed or any(k in pressed for k in QUIT_KEYS):
+                    quit_early = True
+                    break
+                action = keys_to_action(pressed)
+                self.actions.append(action)
+                timestep = env.step(action)
+                steps += 1
+                if self.realtime:
+                    tick += dims.CONTROL_TIMESTEP
+                    delay = tick - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                    else:
+                        tick = time.perf_counter()
+            if self.display is not None and not quit_early:  # the last state
+                self.display.show(self._base_env, status_lines(self._base_env, length - steps))
+        finally:
+            if isinstance(env, RecordingEnvironment):
+                env.close()
+                recorded = env.paths[-1] if env.paths else None
+                if tmpdir is not None:
+                    if recorded is not None:
+                        shutil.move(recorded, self._record)
+                        recorded = self._record
+                    shutil.rmtree(tmpdir, ignore_errors=True)
+                self.path = recorded
+        snapshot = self._base_env.task.snapshot(self._base_env.physics)
+        return {"steps": steps, "quit": quit_early, "path": self.path,
+                "scores": [p.score for p in snapshot.players]}
+
+
+# ---- command line ---------------------------------------------------------------------
+
+
+def _load_factory(spec: str):
+    module, _, name = spec.partition(":")
+    if not name:
+        raise ValueError(f"--agent {spec!r} must be module:function")
+    return getattr(importlib.import_module(module), name)
+
+
+def build_env(args):
+    from goalcycle_suite import probes, suite
+    kwargs = {}
+    if args.seed is not None:
+        kwargs["random"] = args.seed
+    if args.episode_length is not None:
+        kwargs["episode_length"] = args.episode_length
+    controllers = None
+    agent = None
+    if args.agent:
+        agent = AgentCoPlayer(_load_factory(args.agent)(args.agent_path) if args.agent_path
+                              else _load_factory(args.agent)())
+        controllers = [agent]
+        kwargs["coplayer"] = "bot"  # an avatar for it; the controller replaces the bot
+    elif args.coplayer:
+        kwargs["coplayer"] = args.coplayer
+    if args.dropout:
+        kwargs["dropout"] = args.dropout
+    if controllers is not None:
+        kwargs["coplayer_controllers"] = controllers
+    if args.probe:
+        if args.coplayer == "replay":
+            env = probes.load_probe(args.probe, **kwargs)
+        else:
+            kwargs.setdefault("coplayer", "none")
+            env = probes.load_probe_world(args.probe, **kwargs)
+        task_name = args.probe
+    else:
+        kwargs.setdefault("coplayer", "none")
+        env = suite.load(suite.DOMAIN, args.task, task_kwargs=kwargs)
+        task_name = args.task
+    if agent is not None:
+        agent.bind(env)
+    return env, task_name
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Play GoalCycle3D from the keyboard. " + HELP)
+    parser.add_argument("--task", default="four_goals", help="a suite task (suite.ALL_TASKS)")
+    parser.add_argument("--probe", default=None, help="play a probe world (goalcycle_suite.probes)")
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--episode-length", type=int, default=None)
+    parser.add_argument("--coplayer", choices=["none", "bot", "replay"], default=None,
+                        help="alone (default), beside the expert bot, or (probes) its demo")
+    parser.add_argument("--agent", default=None,
+                        help="a trained agent as co-player: module:function returning an "
+                             "actor, e.g. agent_mpo:load_actor")
+    parser.add_argument("--agent-path", default=None, help="argument of --agent's function")
+    parser.add_argument("--dropout", choices=["no", "full", "half", "probabilistic"])
+    parser.add_argument("--record", default=None, help="MCAP path to record to")
+    parser.add_argument("--name", default="", help="player label stored in the metadata")
+    parser.add_argument("--size", type=int, nargs=2, default=(480, 1280), metavar=("H", "W"))
+    args = parser.parse_args(argv)
+    if args.probe and args.seed is not None:
+        parser.error("--seed would change a probe's world; a probe has its own seed")
+    env, task_name = build_env(args)  # not reset here: a probe's world is its first episode
+    window = GlfwWindow(env, size=tuple(args.size), title=f"GoalCycle3D: {task_name}")
+    metadata = {"task": task_name, "player_name": args.name}
+    if args.probe:
+        metadata["probe"] = args.probe
+    session = PlaySession(env, window, display=window, record=args.record, metadata=metadata)
+    try:
+        result = session.run()
+    finally:
+        window.close()
+    print(f"{result['steps']} steps, scores {result['scores']}"
+          + (f", recorded to {result['path']}" if result["path"] else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
