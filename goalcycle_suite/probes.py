@@ -53,7 +53,9 @@ from goalcycle_suite.params import TaskParams
 
 PROBE_SEED_MIN = 10**9
 PROBE_SEED_MAX = 2**32 - 1
-DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "probes"
+# The repository's data/probes; GOALCYCLE_PROBES_DIR points elsewhere (an installed copy).
+DATA_DIR = Path(os.environ.get("GOALCYCLE_PROBES_DIR")
+                or Path(__file__).resolve().parent.parent / "data" / "probes")
 DEMONSTRATION_STEPS = 1800
 
 

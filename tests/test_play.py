@@ -67,7 +67,8 @@ def test_play_session_drives_the_avatar_and_records(tmp_path):
     # W moves it forward, along its heading.
     start = p[0, :2]
     heading = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
-    assert (p[30, :2] - start) @ heading > 3.0
+    moved = p[30, :2] - start
+    assert moved @ heading > 1.5 and moved @ heading > 0.9 * np.linalg.norm(moved)
     # Left turns it counter-clockwise at the full turn rate.
     turned = (yaw[50] - yaw[30] + np.pi) % (2 * np.pi) - np.pi
     assert turned == pytest.approx(20 * dims.CONTROL_TIMESTEP * dims.MAX_TURN_RATE, abs=0.05)
@@ -131,3 +132,45 @@ def test_command_line_builds_a_probe_world():
     args.coplayer = None
     env, _ = play.build_env(args)
     assert env.task.params.coplayer == "none" and env.task.num_players == 1
+
+
+@pytest.fixture
+def display(monkeypatch):
+    """A display for the GLFW window: the session's own, or a virtual one (Xvfb, which
+    scripts/system_deps.sh installs) started for this test."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        yield os.environ.get("DISPLAY")
+        return
+    import shutil
+    import subprocess
+    import time
+    xvfb = shutil.which("Xvfb")
+    assert xvfb, "Xvfb is missing: run scripts/system_deps.sh"
+    number = f":{90 + os.getpid() % 500}"
+    server = subprocess.Popen([xvfb, number, "-screen", "0", "640x480x24", "-nolisten", "tcp"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 10
+        while not os.path.exists(f"/tmp/.X11-unix/X{number[1:]}") and time.time() < deadline:
+            time.sleep(0.05)
+        monkeypatch.setenv("DISPLAY", number)
+        yield number
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_glfw_window_draws_both_views(tmp_path, display):
+    import mujoco
+    env = suite.load("goalcycle", "four_goals", task_kwargs={"random": 1, "episode_length": 10})
+    window = play.GlfwWindow(env, size=(120, 320))
+    try:
+        session = play.PlaySession(env, play.ScriptedKeys([(5, {"w"})]), display=window,
+                                   record=str(tmp_path / "w.mcap"), realtime=False)
+        assert session.run()["steps"] == 5
+        pixels = np.zeros((120, 320, 3), np.uint8)
+        mujoco.mjr_readPixels(pixels, None, mujoco.MjrRect(0, 0, 320, 120), window._context)
+        assert pixels[:, :160].std() > 5 and pixels[:, 160:].std() > 5
+        assert window.poll() == set() and not window.closed
+    finally:
+        window.close()

@@ -179,7 +179,7 @@ class GlfwWindow:
         model = env.physics.model.ptr
         self._scene = mujoco.MjvScene(model, maxgeom=10000)
         self._option = mujoco.MjvOption()
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
         self._follow = mujoco.MjvCamera()
         self._follow.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._follow.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA,
@@ -214,9 +214,14 @@ class GlfwWindow:
             mujoco.mjv_updateScene(model, data, self._option, None, camera,
                                    mujoco.mjtCatBit.mjCAT_ALL, self._scene)
             mujoco.mjr_render(viewport, self._scene, self._context)
+        rect = mujoco.MjrRect(0, 0, width, height)
+        status, help_text = [l for l in lines if l != HELP], [l for l in lines if l == HELP]
         mujoco.mjr_overlay(mujoco.mjtFont.mjFONT_NORMAL, mujoco.mjtGridPos.mjGRID_TOPLEFT,
-                           mujoco.MjrRect(0, 0, width, height), "\n".join(lines), "",
-                           self._context)
+                           rect, "\n".join(status), "", self._context)
+        if help_text:
+            mujoco.mjr_overlay(mujoco.mjtFont.mjFONT_NORMAL,
+                               mujoco.mjtGridPos.mjGRID_BOTTOMLEFT, rect, help_text[0], "",
+                               self._context)
         glfw.swap_buffers(self._window)
 
     def close(self) -> None:

@@ -238,3 +238,19 @@ def plot_trajectory(source, out_png=None, *, players: Sequence[int] | None = Non
         os.makedirs(directory, exist_ok=True)
     figure.savefig(out_png, dpi=dpi)
     return out_png
+
+
+def main(argv=None) -> int:
+    """python -m goalcycle_suite.viewing.plots RECORDING.mcap OUT.png [--color-by goal]"""
+    import argparse
+    parser = argparse.ArgumentParser(description="Plot a recorded episode's trajectories")
+    parser.add_argument("recording")
+    parser.add_argument("out")
+    parser.add_argument("--color-by", choices=["time", "goal"], default="time")
+    args = parser.parse_args(argv)
+    print(plot_trajectory(args.recording, args.out, color_by=args.color_by))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

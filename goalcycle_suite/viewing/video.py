@@ -41,6 +41,7 @@ CAMERA_ALIASES = {
     "first_person": "focal/first_person",
 }
 DEFAULT_SIZE = (480, 640)
+_EYE_AHEAD = 0.3  # metres
 
 
 def camera_names(camera) -> tuple[str, ...]:
@@ -117,14 +118,16 @@ class FrameRenderer:
 
 def eye_camera(model, data, name: str, pitch: float, camera: mujoco.MjvCamera | None = None):
     """A free camera at model camera `name`'s position, looking along its body's heading,
-    tilted up by `pitch` radians (the avatar's look angle)."""
+    tilted up by `pitch` radians (the avatar's look angle). The eye sits 0.3 m ahead of
+    the camera, so that the near clipping plane cuts away the avatar's own sphere and
+    nose, which would otherwise fill the view."""
     if camera is None:
         camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
-    eye = data.cam_xpos[cam_id]
     forward = data.xmat[model.cam_bodyid[cam_id]].reshape(3, 3)[:, 0]
     yaw = math.atan2(forward[1], forward[0])
+    eye = data.cam_xpos[cam_id] + _EYE_AHEAD * np.array([math.cos(yaw), math.sin(yaw), 0.0])
     camera.distance = 0.05
     camera.azimuth = math.degrees(yaw)
     camera.elevation = math.degrees(pitch)
@@ -386,3 +389,25 @@ def read_video(path) -> np.ndarray:
         return np.stack([np.asarray(f) for f in reader])
     finally:
         reader.close()
+
+
+def main(argv=None) -> int:
+    """python -m goalcycle_suite.viewing.video RECORDING.mcap OUT.mp4 [--camera ...]"""
+    import argparse
+    parser = argparse.ArgumentParser(description="Render a recorded episode to MP4")
+    parser.add_argument("recording")
+    parser.add_argument("out")
+    parser.add_argument("--camera", default="top_down+follow")
+    parser.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"))
+    parser.add_argument("--fps", type=float, default=30.0)
+    parser.add_argument("--every", type=int, default=1)
+    parser.add_argument("--no-overlay", action="store_true")
+    args = parser.parse_args(argv)
+    result = replay_video(args.recording, args.out, camera=args.camera, fps=args.fps,
+                          size=tuple(args.size), every=args.every, overlay=not args.no_overlay)
+    print(f"{result['frames']} frames -> {result['path']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
