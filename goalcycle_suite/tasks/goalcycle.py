@@ -205,7 +205,6 @@ class GoalCycleTask(composer.Task):
             data.qpos[h.qpos[3]] = yaw
             data.qvel[h.qvel] = 0.0
             data.ctrl[h.ctrl] = 0.0
-        self._state_version += 1
         self._game_states = [game.PlayerGameState() for _ in self._avatars]
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
