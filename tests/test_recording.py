@@ -16,7 +16,6 @@ from goalcycle_suite import suite
 from goalcycle_suite.arenas.layout import sample_layout
 from goalcycle_suite.bots.replay import ReplayCoPlayer
 from goalcycle_suite.lidar import local_ray_directions
-from goalcycle_suite.params import TaskParams
 from goalcycle_suite.recording import RecordingEnvironment, RecordingError, read_trajectory
 from goalcycle_suite.recording import schemas
 from goalcycle_suite.recording.scene import time_ns
@@ -439,8 +438,6 @@ def test_replay_coplayer_reproduces_the_recorded_bot(tmp_path):
     assert scores[-1] == recorded.scores[-1, 1]
 
 
-@pytest.mark.skipif("replay_path" not in TaskParams.field_names(),
-                    reason="the task's 'replay' co-player is not wired in")
 def test_replay_task_kwargs_rebuild_the_recorded_world(tmp_path):
     recorded, path = bot_recording(tmp_path, steps=240)
     env = suite.load("goalcycle", "four_goals",
