@@ -33,6 +33,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite.recording import schemas
 from goalcycle_suite.recording.mcap_writer import McapWriter
 from goalcycle_suite.recording.scene import StepEncoder, world_update
+from goalcycle_suite.wrappers import EnvironmentWrapper
 
 COMPRESSIONS = ("zstd", "lz4", "none")
 # Chunks are finished every `flush_every` steps; this cap only bounds a chunk's memory.
@@ -291,7 +292,7 @@ class _Sink:
             file.close(reason, complete)
 
 
-class RecordingEnvironment(dm_env.Environment):
+class RecordingEnvironment(EnvironmentWrapper):
     """Wraps a suite environment and records each episode to its own MCAP file.
 
     Args:
@@ -384,23 +385,6 @@ class RecordingEnvironment(dm_env.Environment):
             self._sink.close(f"exception: {exc_type.__name__}: {exc}")
         self.close()
 
-    def observation_spec(self):
-        return self._env.observation_spec()
-
-    def action_spec(self):
-        return self._env.action_spec()
-
-    def reward_spec(self):
-        return self._env.reward_spec()
-
-    def discount_spec(self):
-        return self._env.discount_spec()
-
-    def __getattr__(self, name):
-        # Only called for names not found on the wrapper: task, physics, random_state, ...
-        if name.startswith("__") or name in ("_env", "_sink"):
-            raise AttributeError(name)
-        return getattr(self._env, name)
 
     # ---- recording --------------------------------------------------------------------
 

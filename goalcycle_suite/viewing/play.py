@@ -38,6 +38,7 @@ import numpy as np
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.coplayers import CoPlayer
+from goalcycle_suite.wrappers import EnvironmentWrapper
 
 # action index -> (keys for +1, keys for -1)
 KEYMAP: dict[int, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -262,37 +263,11 @@ def status_lines(env, steps_left: int | None = None) -> list[str]:
     return [f"step {snapshot.step}{left}", scores, HELP]
 
 
-class _Borrowed(dm_env.Environment):
+class _Borrowed(EnvironmentWrapper):
     """The caller's environment, lent to a recorder: closing the recorder leaves it open."""
-
-    def __init__(self, env):
-        self._env = env
-
-    def reset(self):
-        return self._env.reset()
-
-    def step(self, action):
-        return self._env.step(action)
-
-    def observation_spec(self):
-        return self._env.observation_spec()
-
-    def action_spec(self):
-        return self._env.action_spec()
-
-    def reward_spec(self):
-        return self._env.reward_spec()
-
-    def discount_spec(self):
-        return self._env.discount_spec()
 
     def close(self):
         pass
-
-    def __getattr__(self, name):
-        if name.startswith("__") or name == "_env":
-            raise AttributeError(name)
-        return getattr(self._env, name)
 
 
 class PlaySession:
