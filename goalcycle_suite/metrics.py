@@ -19,6 +19,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 
 from goalcycle_suite import suite
+from goalcycle_suite.loop import play_episode
 
 
 def cultural_transmission(expert: float, full: float, solo: float, half: float) -> float:
@@ -62,13 +63,7 @@ class CTResult:
 def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]) -> tuple[float, float]:
     """One episode; returns (the focal player's score, the first co-player's score)."""
     env = suite.load("goalcycle", task, task_kwargs={**task_kwargs, "random": seed})
-    actor = make_actor(env)
-    timestep = env.reset()
-    actor.observe_first(timestep)
-    while not timestep.last():
-        action = actor.select_action(timestep.observation)
-        timestep = env.step(action)
-        actor.observe(action, timestep)
+    play_episode(env, make_actor(env))
     players = env.task.snapshot(env.physics).players
     expert = players[1].score if len(players) > 1 else float("nan")
     env.close()

@@ -49,6 +49,7 @@ import numpy as np
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
+from goalcycle_suite.loop import play_episode
 from goalcycle_suite.params import TaskParams
 
 PROBE_SEED_MIN = 10**9
@@ -265,12 +266,7 @@ def record_demonstration(probe: Probe, path=None, *, demonstrator=None, seed: in
                                   metadata=metadata) as recorder:
             actor = PrivilegedActor(recorder, demonstrator,
                                     seed=(probe.seed if seed is None else seed) % 2**32)
-            timestep = recorder.reset()
-            actor.observe_first(timestep)
-            while not timestep.last():
-                action = actor.select_action(timestep.observation)
-                timestep = recorder.step(action)
-                actor.observe(action, timestep)
+            play_episode(recorder, actor)
         path.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(recorder.paths[-1], path)
     return read_trajectory(path)
