@@ -8,7 +8,6 @@ x axis (yaw 0) with the avatar running along +y across them.
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
+import scenes
 
 W = 16.0
 R = dims.AVATAR_RADIUS
@@ -52,16 +52,7 @@ def env():
 def stage(env, pillars=(), logs=(), spawns=((0.0, -6.0, STAND_Z),), yaws=(NORTH,),
           goals=FAR_GOALS):
     """Plays the next episodes in a hand-built scene; returns the first TimeStep."""
-    layout = env.task.layout
-    layout = dataclasses.replace(
-        layout,
-        pillars=np.asarray(pillars, dtype=float).reshape(-1, 4),
-        logs=np.asarray(logs, dtype=float).reshape(-1, 6),
-        goal_positions=np.asarray(goals, dtype=float)[:layout.params.num_goals],
-        spawn_positions=np.asarray(spawns, dtype=float).reshape(-1, 3),
-        spawn_yaws=np.asarray(yaws, dtype=float))
-    env.task.use_layout(layout)
-    return env.reset()
+    return scenes.stage(env, pillars, logs, spawns, yaws, goals)
 
 
 def position(env, who: str = "focal") -> np.ndarray:

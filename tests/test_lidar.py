@@ -7,7 +7,6 @@ worked out by hand. Goals not in use are parked 1 km up, beyond the 128 m view.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import mujoco
@@ -18,6 +17,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite import lidar, suite
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
+import scenes
 
 W = 16.0
 R = dims.AVATAR_RADIUS
@@ -48,16 +48,7 @@ def _build(params: TaskParams, seed: int = 0, coplayers=None):
 def stage(env, pillars=(), logs=(), spawns=((0.0, 0.0, STAND_Z),), yaws=(0.0,),
           goals=FAR_GOALS):
     """Plays the next episodes in a hand-built scene; returns the reset TimeStep."""
-    layout = env.task.layout
-    layout = dataclasses.replace(
-        layout,
-        pillars=np.asarray(pillars, dtype=float).reshape(-1, 4),
-        logs=np.asarray(logs, dtype=float).reshape(-1, 6),
-        goal_positions=np.asarray(goals, dtype=float)[:layout.params.num_goals],
-        spawn_positions=np.asarray(spawns, dtype=float).reshape(-1, 3),
-        spawn_yaws=np.asarray(yaws, dtype=float))
-    env.task.use_layout(layout)
-    return env.reset()
+    return scenes.stage(env, pillars, logs, spawns, yaws, goals)
 
 
 def world_direction(row: int, col: int, yaw: float) -> np.ndarray:

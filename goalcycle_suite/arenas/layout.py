@@ -65,10 +65,15 @@ def obstacle_capacity(density: float, world_size: float) -> int:
     return 0 if lam == 0 else int(np.ceil(lam + 7.0 * np.sqrt(lam) + 10))
 
 
+def _sample_count(density: float, world_size: float, rng: np.random.Generator) -> int:
+    """Poisson with mean density x area, capped at the arena's pool size."""
+    return min(rng.poisson(expected_obstacle_count(density, world_size)),
+               obstacle_capacity(density, world_size))
+
+
 def _sample_pillars(params: TaskParams, terrain: Terrain, rng: np.random.Generator) -> np.ndarray:
     w = params.world_size
-    count = min(rng.poisson(expected_obstacle_count(params.vertical_obstacle_density, w)),
-                obstacle_capacity(params.vertical_obstacle_density, w))
+    count = _sample_count(params.vertical_obstacle_density, w, rng)
     rows = []
     for _ in range(count):
         radius = rng.uniform(*dims.PILLAR_DIAMETER_RANGE) / 2.0
@@ -104,8 +109,7 @@ def _clip_segment_to_square(p0: np.ndarray, p1: np.ndarray, half: float):
 
 def _sample_logs(params: TaskParams, terrain: Terrain, rng: np.random.Generator) -> np.ndarray:
     w = params.world_size
-    count = min(rng.poisson(expected_obstacle_count(params.horizontal_obstacle_density, w)),
-                obstacle_capacity(params.horizontal_obstacle_density, w))
+    count = _sample_count(params.horizontal_obstacle_density, w, rng)
     rows = []
     for _ in range(count):
         x, y = rng.uniform(-w / 2, w / 2, size=2)
