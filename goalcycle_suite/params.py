@@ -51,6 +51,8 @@ class TaskParams:
       bot_noise: probability per step that the bot takes a random action.
       dropout: "no", "full", "half" or "probabilistic" expert dropout.
       dropout_probability: per-step flip probability of the "probabilistic" scheme.
+      dropout_step: the "half" scheme's last visible step; None means floor(N / 2), N
+        the episode length (the recall and neural-probe analyses move it).
       replay_path: the MCAP recording a "replay" co-player plays back (the world is
         rebuilt from it); replay_player: which recorded player it replays.
     """
@@ -69,6 +71,7 @@ class TaskParams:
     bot_noise: float = 0.0
     dropout: str = "no"
     dropout_probability: float = 20.0 / 1800.0
+    dropout_step: int | None = None
     replay_path: str | None = None
     replay_player: int = 0
 
@@ -100,6 +103,11 @@ class TaskParams:
         if isinstance(self.replay_player, bool) or not isinstance(self.replay_player, int) \
                 or self.replay_player < 0:
             raise ValueError(f"TaskParams.replay_player={self.replay_player!r} must be an integer >= 0")
+        if self.dropout_step is not None and (
+                isinstance(self.dropout_step, bool) or not isinstance(self.dropout_step, int)
+                or not 0 <= self.dropout_step <= self.episode_length):
+            raise ValueError(f"TaskParams.dropout_step={self.dropout_step!r} must be None or an "
+                             f"integer in [0, episode_length={self.episode_length}]")
         if not isinstance(self.uniform_topology, bool):
             raise ValueError(
                 f"TaskParams.uniform_topology={self.uniform_topology!r} must be True or False")

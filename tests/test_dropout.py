@@ -86,3 +86,18 @@ def test_hidden_expert_keeps_playing_and_scoring():
         assert timestep.observation["avatar_visible"] == 0
         np.testing.assert_array_equal(timestep.observation["avatar"], 0)
     assert env.task.snapshot(env.physics).players[1].score > 3
+
+
+@pytest.mark.parametrize("last", [0, 1, 900])
+def test_half_with_a_dropout_step_drops_out_after_it(last):
+    schedule = DropoutSchedule("half", 3600, 0.0, np.random.default_rng(0), last_visible_step=last)
+    visible = [schedule.initial_visible()] + [schedule.next_visible(t) for t in range(1, 3601)]
+    assert visible == [t <= last for t in range(3601)]
+
+
+def test_dropout_step_is_checked_against_the_episode_length():
+    with pytest.raises(ValueError, match="dropout_step=1801"):
+        TaskParams(dropout="half", dropout_step=1801)
+    with pytest.raises(ValueError, match="dropout_step=1.5"):
+        TaskParams(dropout="half", dropout_step=1.5)
+    assert TaskParams(dropout="half", episode_length=3600, dropout_step=900).dropout_step == 900

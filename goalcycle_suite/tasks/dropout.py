@@ -4,7 +4,8 @@ Step t counts control steps from 1; the state at reset (t = 0) is `initial_visib
 and `next_visible(t)` is the state during and after step t. The paper's schemes:
   "no"            always visible;
   "full"          never visible;
-  "half"          visible for t <= floor(N / 2), N the episode length;
+  "half"          visible for t <= floor(N / 2), N the episode length (or for
+                  t <= dropout_step when the task sets one);
   "probabilistic" starts visible and flips with probability p at every step.
 """
 
@@ -17,11 +18,11 @@ from goalcycle_suite.params import DROPOUT_SCHEMES, TaskParams
 
 class DropoutSchedule:
     def __init__(self, scheme: str, episode_length: int, probability: float,
-                 rng: np.random.Generator):
+                 rng: np.random.Generator, last_visible_step: int | None = None):
         if scheme not in DROPOUT_SCHEMES:
             raise ValueError(f"dropout={scheme!r} is not one of {DROPOUT_SCHEMES}")
         self.scheme = scheme
-        self._half = episode_length // 2
+        self._half = episode_length // 2 if last_visible_step is None else last_visible_step
         self._probability = probability
         self._rng = rng
         self._visible = self.initial_visible()
@@ -41,4 +42,4 @@ class DropoutSchedule:
 def make_schedule(params: TaskParams, rng: np.random.Generator) -> DropoutSchedule:
     # Its own stream, so that flips do not shift any other draw of the episode.
     return DropoutSchedule(params.dropout, params.episode_length, params.dropout_probability,
-                           np.random.default_rng(rng.integers(2**63)))
+                           np.random.default_rng(rng.integers(2**63)), params.dropout_step)
