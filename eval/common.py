@@ -1,0 +1,77 @@
+"""What every evaluation section shares: the policy under test, the run settings, results.
+
+Each section is a module `eval/<name>.py` with
+
+    def run(policy: PolicySpec, settings: Settings, out_dir: str) -> SectionResult
+
+that writes its figures (PNG) and recordings (MCAP) under `out_dir` and returns every
+number it measured. `eval/report.py` runs the sections and assembles the report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+# Evaluation seeds: below the probe range (goalcycle_suite.probes.PROBE_SEED_MIN = 1e9) as
+# every non-probe seed must be, and far above any seed a training run draws
+# (run.py draws `--seed + episode`), so no evaluation world is a training world.
+EVAL_SEED_BASE = 900_000_000
+
+REFERENCE_POLICIES = ("random", "oracle", "follower", "remember")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """The policy under evaluation: an agent checkpoint (or logdir), or a reference policy.
+
+    `make_actor(env)` builds an Acme-style actor for one episode (the signature that
+    goalcycle_suite.metrics.measure_ct takes). It must be picklable when episodes run in
+    worker processes, so it is rebuilt from `kind` and `source` in each process.
+    """
+
+    kind: str      # "checkpoint" or "reference"
+    source: str    # checkpoint path / logdir, or one of REFERENCE_POLICIES
+    label: str     # how the report names it
+
+    def __post_init__(self):
+        if self.kind not in ("checkpoint", "reference"):
+            raise ValueError(f"PolicySpec.kind={self.kind!r} must be 'checkpoint' or 'reference'")
+        if self.kind == "reference" and self.source not in REFERENCE_POLICIES:
+            raise ValueError(f"policy={self.source!r} is not one of {REFERENCE_POLICIES}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How big and how parallel an evaluation is; `quick` is the smoke-size report."""
+
+    quick: bool = False
+    workers: int = 1               # episodes run in this many processes
+    seed_base: int = EVAL_SEED_BASE
+    progress: bool = True          # progress bars on stderr
+    recordings_per_section: int = 2
+
+    def __post_init__(self):
+        if self.workers < 1:
+            raise ValueError(f"workers={self.workers!r} must be >= 1")
+        if self.recordings_per_section < 0:
+            raise ValueError(f"recordings_per_section={self.recordings_per_section!r} must be >= 0")
+
+
+@dataclasses.dataclass
+class SectionResult:
+    """One section of the report: its numbers (JSON-able), figures and recordings.
+
+    Paths in `figures` and `recordings` are relative to the report's output folder;
+    `markdown` is the section's body (tables and short prose), without its heading.
+    """
+
+    name: str
+    title: str
+    numbers: dict[str, Any]
+    markdown: str
+    figures: list[str] = dataclasses.field(default_factory=list)
+    recordings: list[str] = dataclasses.field(default_factory=list)
+
+
+SectionRunner = Callable[[PolicySpec, Settings, str], SectionResult]

@@ -1,0 +1,53 @@
+"""From a PolicySpec to `make_actor(env)`, once per process.
+
+An agent checkpoint is loaded and its policy step compiled once per process (the first
+episode pays for it); reference policies come from goalcycle_suite.bots.baselines.
+Agent actors act with the Gaussian's mean (deterministic evaluation).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+from eval.common import PolicySpec
+
+_FACTORIES: dict[tuple[str, str], Callable] = {}
+
+
+def factory(spec: PolicySpec) -> Callable:
+    """`make_actor(env)` for `spec`, built once per process and cached."""
+    key = (spec.kind, spec.source)
+    if key not in _FACTORIES:
+        if spec.kind == "reference":
+            from goalcycle_suite.bots.baselines import BASELINES
+            _FACTORIES[key] = BASELINES[spec.source]
+        else:
+            import agent_mpo
+            _FACTORIES[key] = agent_mpo.actor_factory(spec.source, deterministic=True)
+    return _FACTORIES[key]
+
+
+def _make_actor(spec: PolicySpec, env):
+    return factory(spec)(env)
+
+
+def make_actor_for(spec: PolicySpec) -> Callable:
+    """A picklable `make_actor(env)` (for measure_ct and worker processes)."""
+    return functools.partial(_make_actor, spec)
+
+
+def from_arguments(checkpoint: str | None, policy: str | None) -> PolicySpec:
+    """The spec for the CLI's `--checkpoint PATH` or `--policy NAME` (exactly one)."""
+    if (checkpoint is None) == (policy is None):
+        raise ValueError("give exactly one of --checkpoint PATH or --policy "
+                         "random|oracle|follower|remember")
+    if checkpoint is not None:
+        import os
+        if not os.path.exists(checkpoint):
+            raise ValueError(f"--checkpoint {checkpoint!r}: no such file or folder")
+        label = os.path.basename(os.path.normpath(checkpoint))
+        return PolicySpec("checkpoint", checkpoint, label)
+    return PolicySpec("reference", policy, {"random": "random", "oracle": "solo oracle",
+                                            "follower": "follower",
+                                            "remember": "follow-and-remember"}.get(policy, policy))
