@@ -9,6 +9,10 @@ Presets:
 Ablations (the paper's names; letters: Memory, Expert, Dropout, Attention Loss):
   MEDAL  everything;  ME-AL  no expert dropout;  MED--  no attention loss;
   -EDAL  an equally sized MLP instead of the LSTM;  M----  memory only (no expert).
+With domain randomisation of the task (MEDAL's switches, on 5-goal games):
+  MEDAL-ADR  automatic domain randomisation (goalcycle_suite.curriculum, agent_mpo.adr);
+  MEDAL--DR  uniform over the ranges ADR can reach, no adaptation;
+  MEDAL---   fixed at the ranges' end points, no randomisation.
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ ABLATIONS = {
     "-EDAL": ("mlp", True, True, True),
     "M----": ("lstm", False, False, False),
 }
+# The ADR ablations keep MEDAL's switches; the value is agent_mpo.adr's task-sampling mode.
+ADR_ABLATIONS = {"MEDAL-ADR": "adr", "MEDAL--DR": "dr", "MEDAL---": "fixed"}
+ALL_ABLATIONS = tuple(ABLATIONS) + tuple(ADR_ABLATIONS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,36 +74,60 @@ class MPOConfig:
     samples_per_insert: float = 4.0   # learner sequences per actor sequence (0: unlimited)
     param_sync_period: int = 1        # learner steps between parameter copies to actors
 
+    # Training tasks: a parameter set is kept for this many episodes (the paper: 30 to 50),
+    # then resampled (ADR) and the three training-CT episodes run with the current policy.
+    episodes_per_task: int = 30
+    adr_boundary_probability: float = 0.5   # p_b (the paper does not give it; OpenAI's ADR: 0.5)
+    adr_thresholds: tuple[float, float] = (0.75, 0.85)  # th_L, th_H
+    adr_update_every: int = 4               # parameter sets between boundary updates
+
     # Task used by run.py unless --task says otherwise.
     task: str = "four_goals"
     task_overrides: tuple[tuple[str, Any], ...] = (
         ("world_size", 16.0), ("dropout", "probabilistic"))
 
     def __post_init__(self):
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"ablation={self.ablation!r} is not one of {sorted(ABLATIONS)}")
+        if self.ablation not in ALL_ABLATIONS:
+            raise ValueError(f"ablation={self.ablation!r} is not one of {sorted(ALL_ABLATIONS)}")
+        low, high = self.adr_thresholds
+        if not 0.0 <= low <= high:
+            raise ValueError(f"adr_thresholds={self.adr_thresholds!r} must be (th_L, th_H) "
+                             "with 0 <= th_L <= th_H")
+        if not 0.0 <= self.adr_boundary_probability <= 1.0:
+            raise ValueError(f"adr_boundary_probability={self.adr_boundary_probability!r} "
+                             "must lie in [0, 1]")
         for name in ("core_size", "num_samples", "batch_size", "unroll_length",
-                     "replay_capacity", "target_update_period"):
+                     "replay_capacity", "target_update_period", "episodes_per_task",
+                     "adr_update_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
         if self.unroll_length < 2:
             raise ValueError(f"unroll_length={self.unroll_length} must be >= 2 (Retrace needs a next step)")
 
     @property
+    def _switches(self) -> tuple:
+        return ABLATIONS["MEDAL" if self.ablation in ADR_ABLATIONS else self.ablation]
+
+    @property
     def memory(self) -> str:
-        return ABLATIONS[self.ablation][0]
+        return self._switches[0]
 
     @property
     def expert(self) -> bool:
-        return ABLATIONS[self.ablation][1]
+        return self._switches[1]
 
     @property
     def dropout(self) -> bool:
-        return ABLATIONS[self.ablation][2]
+        return self._switches[2]
 
     @property
     def attention(self) -> bool:
-        return ABLATIONS[self.ablation][3]
+        return self._switches[3]
+
+    @property
+    def adr_mode(self) -> str | None:
+        """"adr", "dr" or "fixed" for the ADR ablations; None: the task's own parameters."""
+        return ADR_ABLATIONS.get(self.ablation)
 
     def task_kwargs(self) -> dict[str, Any]:
         """What the ablation means for the training task's co-player and dropout."""
@@ -119,8 +150,9 @@ class MPOConfig:
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "MPOConfig":
         data = dict(data)
-        for key in ("torso_sizes", "attention_sizes"):
-            data[key] = tuple(data[key])
+        for key in ("torso_sizes", "attention_sizes", "adr_thresholds"):
+            if key in data:
+                data[key] = tuple(data[key])
         data["task_overrides"] = tuple(tuple(kv) for kv in data["task_overrides"])
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -140,12 +172,17 @@ PRESETS: dict[str, MPOConfig] = {
                        head_size=16, attention_sizes=(8, 8), num_samples=4, batch_size=2,
                        unroll_length=8, replay_capacity=64, min_replay_size=2,
                        samples_per_insert=0.0, target_update_period=5,
+                       episodes_per_task=2, adr_update_every=1,
                        task_overrides=(("world_size", 16.0), ("dropout", "probabilistic"),
                                        ("episode_length", 100))),
 }
 
 
 def get_config(preset: str, ablation: str = "MEDAL", **overrides) -> MPOConfig:
+    """The preset's configuration for `ablation`; the ADR ablations train on 5-goal games
+    (the paper's MEDAL-ADR never saw a 4-goal game) unless `task` says otherwise."""
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is not one of {sorted(PRESETS)}")
+    if ablation in ADR_ABLATIONS:
+        overrides.setdefault("task", "five_goals")
     return PRESETS[preset].replace(ablation=ablation, **overrides)

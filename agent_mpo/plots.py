@@ -1,4 +1,10 @@
-"""Training curves from a run's log.jsonl: `python -m agent_mpo.plots LOGDIR [OUT.png]`."""
+"""Training curves from a run's log.jsonl: `python -m agent_mpo.plots LOGDIR [OUT.png]`.
+
+`plot_training` draws the score, the training CT and the losses; `plot_adr_ranges` (written
+as adr_ranges.png beside training.png for an ADR run) the randomisation ranges over
+training, one panel per parameter, as in the paper's Figure "Expansion of parameter
+randomisation ranges over time".
+"""
 
 from __future__ import annotations
 
@@ -22,6 +28,8 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
     steps = [r["env_steps"] for r in rows]
     panels = [("score", "score (last 20 episodes)"), ("critic_loss", "critic loss"),
               ("policy_loss", "policy loss"), ("attention_loss", "attention loss")]
+    if any("training_ct" in r for r in rows):
+        panels.insert(1, ("training_ct", "training CT (last 5 sets)"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
     for ax, (key, title) in zip(axes, panels):
         ax.plot(steps, [r.get(key, float("nan")) for r in rows], color="tab:blue")
@@ -35,7 +43,53 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
     return out_png
 
 
+def adr_parameters(rows: list[dict]) -> list[str]:
+    """The parameters whose ranges a log records, in the order they first appear."""
+    names: list[str] = []
+    for row in rows:
+        for key in row:
+            if key.startswith("adr/") and key.endswith("/low") and key[4:-4] not in names:
+                names.append(key[4:-4])
+    return names
+
+
+def plot_adr_ranges(logdir: str, out_png: str | None = None) -> str:
+    """Each ADR parameter's range [low, high] against environment steps."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_log(logdir)
+    names = adr_parameters(rows)
+    if not names:
+        raise ValueError(f"{logdir}/log.jsonl records no ADR ranges (was it an ADR run?)")
+    columns = min(4, len(names))
+    lines = (len(names) + columns - 1) // columns
+    fig, axes = plt.subplots(lines, columns, figsize=(3.6 * columns, 2.6 * lines), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        kept = [r for r in rows if f"adr/{name}/low" in r]
+        steps = [r["env_steps"] for r in kept]
+        low = [r[f"adr/{name}/low"] for r in kept]
+        high = [r[f"adr/{name}/high"] for r in kept]
+        ax.fill_between(steps, low, high, step="post", color="tab:blue", alpha=0.3, lw=0)
+        ax.step(steps, low, where="post", color="tab:blue", lw=1)
+        ax.step(steps, high, where="post", color="tab:blue", lw=1)
+        ax.set_title(name.replace("_", " "), fontsize=9)
+        ax.set_xlabel("environment steps", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    out_png = out_png or os.path.join(logdir, "adr_ranges.png")
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
 if __name__ == "__main__":
     if len(sys.argv) not in (2, 3):
         raise SystemExit("usage: python -m agent_mpo.plots LOGDIR [OUT.png]")
     print(plot_training(*sys.argv[1:]))
+    if adr_parameters(read_log(sys.argv[1])):
+        print(plot_adr_ranges(sys.argv[1]))

@@ -7,6 +7,12 @@ to one thread so that they do not oversubscribe the machine). The main thread sh
 progress, logs scalars (TensorBoard and JSONL under --logdir), checkpoints every
 --checkpoint-every seconds and on Ctrl-C, and a run whose --logdir holds a checkpoint
 resumes from it. Replay is not checkpointed: a resumed run refills it.
+
+Training tasks come from the orchestrator (agent_mpo.adr): a parameter set is kept for
+config.episodes_per_task episodes, then the three training-CT episodes run with the
+current policy and a new set is drawn (ADR, DR or fixed for the ADR ablations; the
+preset's task otherwise). Its state (ADR ranges and queues) is checkpointed with the rest.
+`--distributed ray` runs the same pieces as Ray actors (agent_mpo.distributed).
 """
 
 from __future__ import annotations
@@ -32,8 +38,9 @@ import numpy as np
 import tqdm
 
 from agent_mpo import checkpoint
-from agent_mpo.actor import Actor
-from agent_mpo.config import ABLATIONS, PRESETS, MPOConfig, get_config
+from agent_mpo.actor import Actor, make_policy_step
+from agent_mpo.adr import Orchestrator, training_ct
+from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
 from agent_mpo.replay import SequenceAdder, SequenceReplay
@@ -54,15 +61,34 @@ def parse_args(argv=None):
                         help="goalcycle task name (default: the preset's, four_goals in a "
                              "16 m world with the bot and probabilistic dropout)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the networks and the tasks")
-    parser.add_argument("--ablation", default="MEDAL", choices=sorted(ABLATIONS),
+    parser.add_argument("--ablation", default="MEDAL", choices=sorted(ALL_ABLATIONS),
                         help="the paper's ablations: M(emory) E(xpert) D(ropout) AL (attention "
-                             "loss); a '-' removes one")
+                             "loss), a '-' removes one; MEDAL-ADR trains with automatic domain "
+                             "randomisation, MEDAL--DR uniform over ADR's ranges, MEDAL--- at "
+                             "their end points (these three on five_goals by default)")
     parser.add_argument("--checkpoint-every", type=float, default=300.0,
                         help="seconds between checkpoints")
     parser.add_argument("--log-every", type=float, default=10.0, help="seconds between log rows")
     parser.add_argument("--distributed", default="none", choices=["none", "ray"],
-                        help="'none': the embedded single-process default")
-    return parser.parse_args(argv)
+                        help="'none': the embedded single-process default; 'ray': environment "
+                             "workers, replay, learner and orchestrator as Ray actors")
+    parser.add_argument("--num-actors", type=int, default=2,
+                        help="with --distributed ray: environment worker actors")
+    parser.add_argument("--envs-per-actor", type=int, default=1,
+                        help="with --distributed ray: environments each worker steps")
+    parser.add_argument("--ray-address", default=None,
+                        help="with --distributed ray: an existing cluster's address (default: "
+                             "start Ray on this machine, listening on localhost only)")
+    parser.add_argument("--num-cpus", type=int, default=None,
+                        help="with --distributed ray on this machine: CPUs Ray may use "
+                             "(default: all)")
+    args = parser.parse_args(argv)
+    for name in ("steps", "num_actors", "envs_per_actor"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    if args.num_cpus is not None and args.num_cpus < 1:
+        parser.error(f"--num-cpus={args.num_cpus} must be >= 1")
+    return args
 
 
 class Training:
@@ -79,10 +105,14 @@ class Training:
         # as one compiled computation (op by op took ~6 s on the 2-core machine).
         template = jax.eval_shape(lambda k: init_state(self.networks, k), key)
         restored = checkpoint.load_latest(logdir, template)
-        self.counters = {"env_steps": 0, "episodes": 0}
+        self.counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
+        self.orchestrator = Orchestrator(config, seed)
         if restored is not None:
             path, state, _, counters = restored
+            saved_orchestrator = counters.pop("orchestrator", None)
             self.counters.update(counters)
+            if saved_orchestrator is not None:
+                self.orchestrator.load_state_dict(saved_orchestrator)
             print(f"resuming from {path} at {self.counters['env_steps']:,} environment steps")
         else:
             state = jax.jit(init_state, static_argnums=0)(self.networks, key)
@@ -91,44 +121,105 @@ class Training:
         self.lock = threading.Lock()        # counters and scores (the actor, every step)
         self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
         self.recent_scores: list[float] = []
+        self.moved_boundaries: list[dict] = []  # ADR updates not yet logged
         self.errors: list[BaseException] = []
 
     def save(self) -> str:
         with self.state_lock, self.lock:
-            counters = dict(self.counters)
+            counters = {**self.counters, "orchestrator": self.orchestrator.state_dict()}
             # Copied to host under the lock: the next update donates the device buffers.
             state = jax.device_get(self.learner.state)
         return checkpoint.save(self.logdir, state, self.config, counters)
 
 
-def act(training: Training, env, seed: int, total_steps: int) -> None:
-    """The actor thread: play episodes, write sequences, refresh parameters."""
+def act(training: Training, seed: int, total_steps: int) -> None:
+    """The actor thread: for each parameter set, train for its episodes (writing
+    sequences and refreshing parameters), then measure its training CT."""
+    from goalcycle_suite import suite
     try:
+        config = training.config
+        policy_step = make_policy_step(training.networks)
         adder = SequenceAdder(training.replay)
-        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed)
+        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed,
+                      policy_step=policy_step)
+        # The training-CT episodes use the current policy as it acts in training (sampling).
+        make_ct_actor = lambda env: _CountingActor(
+            Actor(training.networks, training.learner.get_variables(), seed=seed,
+                  policy_step=policy_step), training)
         while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
-            timestep = env.reset()
-            actor.observe_first(timestep)
-            score = 0.0
-            # --steps is exact: the last episode stops at the step budget.
-            while (not timestep.last() and not training.stop.is_set()
-                   and training.counters["env_steps"] < total_steps):
-                action = actor.select_action(timestep.observation)
-                timestep = env.step(action)
-                actor.observe(action, timestep)
-                score += timestep.reward
+            with training.lock:
+                assignment = training.orchestrator.next_assignment()
+            env = suite.load("goalcycle", config.task,
+                             task_kwargs={"random": assignment.world_seed, **assignment.task_kwargs})
+            completed = 0
+            try:
+                while (completed < assignment.episodes and not training.stop.is_set()
+                       and training.counters["env_steps"] < total_steps):
+                    completed += _train_episode(training, env, actor, total_steps)
+            finally:
+                env.close()
+            if completed == assignment.episodes:
+                try:
+                    ct = training_ct(make_ct_actor, config, assignment)
+                except _Stopped:
+                    break
                 with training.lock:
-                    training.counters["env_steps"] += 1
-                    steps = training.counters["env_steps"]
-                if steps % 100 == 0:
-                    actor.update()
-            if timestep.last():
-                with training.lock:
-                    training.counters["episodes"] += 1
-                    training.recent_scores = (training.recent_scores + [score])[-20:]
+                    moved = training.orchestrator.report(assignment, ct)
+                    if moved:
+                        training.moved_boundaries.append(moved)
     except BaseException as e:  # surfaced by the main thread
         training.errors.append(e)
         training.stop.set()
+
+
+def _train_episode(training: Training, env, actor: Actor, total_steps: int) -> int:
+    """One training episode (cut short by the step budget or a stop); 1 if it finished."""
+    timestep = env.reset()
+    actor.observe_first(timestep)
+    score = 0.0
+    # --steps is exact: the last episode stops at the step budget.
+    while (not timestep.last() and not training.stop.is_set()
+           and training.counters["env_steps"] < total_steps):
+        action = actor.select_action(timestep.observation)
+        timestep = env.step(action)
+        actor.observe(action, timestep)
+        score += timestep.reward
+        with training.lock:
+            training.counters["env_steps"] += 1
+            steps = training.counters["env_steps"]
+        if steps % 100 == 0:
+            actor.update()
+    if not timestep.last():
+        return 0
+    with training.lock:
+        training.counters["episodes"] += 1
+        training.recent_scores = (training.recent_scores + [score])[-20:]
+    return 1
+
+
+class _CountingActor:
+    """Counts a training-CT episode's steps (they are not training data) and stops early
+    when the run stops, so that Ctrl-C is not held up by three episodes."""
+
+    def __init__(self, actor: Actor, training: Training):
+        self._actor, self._training = actor, training
+
+    def observe_first(self, timestep):
+        self._actor.observe_first(timestep)
+
+    def select_action(self, observation):
+        if self._training.stop.is_set():
+            raise _Stopped
+        with self._training.lock:
+            self._training.counters["ct_steps"] += 1
+        return self._actor.select_action(observation)
+
+    def observe(self, action, next_timestep):
+        self._actor.observe(action, next_timestep)
+
+
+class _Stopped(Exception):
+    """The run stopped during a training-CT episode; the set is not reported."""
 
 
 def learn(training: Training) -> None:
@@ -161,15 +252,8 @@ def _stop_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    _stop_on_sigterm()
-    if args.distributed == "ray":
-        raise SystemExit("--distributed ray comes with the ADR and Ray issue; "
-                         "the embedded default (--distributed none) runs on one machine")
-    from goalcycle_suite import suite
-    from tensorboardX import SummaryWriter
-
+def resolve_config(args) -> MPOConfig:
+    """The run's configuration: the preset and ablation, or the one saved in --logdir."""
     config = get_config(args.preset, args.ablation)
     if args.task:
         config = config.replace(task=args.task)
@@ -180,14 +264,41 @@ def main(argv=None) -> int:
     os.makedirs(args.logdir, exist_ok=True)
     with open(os.path.join(args.logdir, "config.json"), "w") as f:
         json.dump(config.to_json(), f, indent=2)
+    return config
+
+
+class ScalarLog:
+    """Log rows as JSONL (flushed per row, so a crash loses nothing written) and as
+    TensorBoard scalars, both under the logdir."""
+
+    def __init__(self, logdir: str):
+        from tensorboardX import SummaryWriter
+        self._writer = SummaryWriter(logdir)
+        self._file = open(os.path.join(logdir, "log.jsonl"), "a")
+
+    def write(self, row: dict) -> None:
+        self._file.write(json.dumps(row) + "\n")
+        self._file.flush()
+        for key, value in row.items():
+            if key != "env_steps" and isinstance(value, (int, float)) and np.isfinite(value):
+                self._writer.add_scalar(key, value, row["env_steps"])
+
+    def close(self) -> None:
+        self._writer.close()
+        self._file.close()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    _stop_on_sigterm()
+    config = resolve_config(args)
+    if args.distributed == "ray":
+        from agent_mpo.distributed import train_distributed
+        return train_distributed(args, config)
 
     training = Training(config, args.logdir, args.seed)
-    env = suite.load("goalcycle", config.task,
-                     task_kwargs={"random": args.seed + training.counters["episodes"],
-                                  **config.task_kwargs()})
-    writer = SummaryWriter(args.logdir)
-    log = open(os.path.join(args.logdir, "log.jsonl"), "a")
-    threads = [threading.Thread(target=act, args=(training, env, args.seed, args.steps),
+    log = ScalarLog(args.logdir)
+    threads = [threading.Thread(target=act, args=(training, args.seed, args.steps),
                                 name="actor", daemon=True),
                threading.Thread(target=learn, args=(training,), name="learner", daemon=True)]
     for thread in threads:
@@ -197,28 +308,31 @@ def main(argv=None) -> int:
     last_log = last_checkpoint = time.time()
     bar = tqdm.tqdm(total=args.steps, initial=start_steps, unit="step", dynamic_ncols=True)
     try:
-        while not training.stop.is_set() and training.counters["env_steps"] < args.steps:
+        # The actor thread ends at the step budget, after the last finished set's CT.
+        while not training.stop.is_set() and threads[0].is_alive():
             time.sleep(0.5)
             steps = training.counters["env_steps"]
             bar.update(steps - bar.n)
             metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
             scores = training.recent_scores
             score = float(np.mean(scores)) if scores else float("nan")
-            bar.set_postfix(score=f"{score:.1f}", learner=training.learner.steps,
+            with training.lock:
+                orchestrator = training.orchestrator.scalars()
+                moved, training.moved_boundaries = training.moved_boundaries, []
+            bar.set_postfix(score=f"{score:.1f}", ct=f"{orchestrator.get('training_ct', float('nan')):.2f}",
+                            learner=training.learner.steps,
                             critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
                             policy=f"{metrics.get('policy_loss', float('nan')):.3f}")
             now = time.time()
-            if now - last_log >= args.log_every:
+            if now - last_log >= args.log_every or moved:
                 last_log = now
                 row = {"env_steps": steps, "learner_steps": training.learner.steps,
                        "episodes": training.counters["episodes"], "score": score,
                        "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
-                       **metrics}
-                log.write(json.dumps(row) + "\n")
-                log.flush()
-                for key, value in row.items():
-                    if key != "env_steps" and np.isfinite(value):
-                        writer.add_scalar(key, value, steps)
+                       **metrics, **orchestrator}
+                if moved:
+                    row["adr_moved"] = moved
+                log.write(row)
             if now - last_checkpoint >= args.checkpoint_every:
                 last_checkpoint = now
                 training.save()
@@ -231,7 +345,6 @@ def main(argv=None) -> int:
         bar.close()
         path = training.save()
         print(f"checkpoint: {path}")
-        writer.close()
         log.close()
     if training.errors:
         raise training.errors[0]

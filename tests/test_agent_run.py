@@ -242,3 +242,36 @@ def test_actor_factory_works_with_measure_ct(trained):
     observations, actions = _episode(a, seed=2, length=20)
     _, actions_b = _episode(b, seed=2, length=20, observations=observations)
     np.testing.assert_array_equal(actions, actions_b)
+
+
+def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):
+    logdir, rows, (_, _, config, counters), _ = trained
+    saved = counters["orchestrator"]
+    # 15 training episodes at 2 per set: 7 sets finished (each followed by 3 CT episodes).
+    assert saved["mode"] is None and saved["reported"] == 7 and saved["issued"] >= 7
+    assert counters["ct_steps"] == 7 * 3 * 100
+    assert any("task_sets" in row for row in rows)
+
+
+def test_an_adr_run_logs_ranges_and_resumes_its_adr_state(tmp_path, capsys):
+    from agent_mpo.plots import plot_adr_ranges
+    logdir = tmp_path / "adr"
+    args = ["--preset", "smoke", "--ablation", "MEDAL-ADR", "--steps", "400",
+            "--logdir", str(logdir), "--log-every", "0.2"]
+    assert run.main(args) == 0
+    rows = read_rows(logdir)
+    assert any("adr/world_size/high" in row for row in rows)
+    template = jax.eval_shape(lambda k: init_state(Networks(SMOKE, 5), k), jax.random.PRNGKey(0))
+    _, _, config, counters = checkpoint.load_latest(str(logdir), template)
+    assert config.ablation == "MEDAL-ADR" and config.task == "five_goals"
+    saved = counters["orchestrator"]
+    assert saved["mode"] == "adr" and saved["reported"] == 2
+    assert saved["distribution"]["ranges"]["world_size"] == [20.0, 20.0]
+    # The resumed run carries the orchestrator on from where it was.
+    capsys.readouterr()
+    assert run.main(args[:5] + ["800"] + args[6:]) == 0
+    assert "resuming from" in capsys.readouterr().out
+    counters = checkpoint.load_latest(str(logdir), template)[3]
+    assert counters["orchestrator"]["reported"] == 4
+    assert counters["orchestrator"]["issued"] >= 4
+    assert os.path.exists(plot_adr_ranges(str(logdir)))
