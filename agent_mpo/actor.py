@@ -2,7 +2,8 @@
 
 The actor carries the recurrent state between steps and resets it at every episode's
 first observation. It samples u ~ N(mean, stddev) and sends tanh(u) to the environment;
-with `deterministic=True` it sends tanh(mean) (evaluation).
+with `deterministic=True` it sends tanh(mean) (evaluation). `belief` is the torso's
+output at the last step (the LSTM's hidden state), which the neural probes record.
 """
 
 from __future__ import annotations
@@ -49,17 +50,21 @@ class Actor:
         self._carry = networks.initial_state(1)
         self._is_first = True
         self._pending = None
+        self._belief_inputs = None  # (carry before, lidar, prev_reward) of the last step
+        self._belief_step = None
 
     def observe_first(self, timestep) -> None:
         self._carry = self._networks.initial_state(1)
         self._is_first = True
+        self._belief_inputs = None
 
     def select_action(self, observation) -> np.ndarray:
         self._key, key = jax.random.split(self._key)
         state_before = self._carry
+        lidar, prev_reward = jnp.asarray(observation["lidar"]), jnp.asarray(observation["prev_reward"])
         raw, log_prob, action, self._carry = self._step(
-            self._params, self._carry, jnp.asarray(observation["lidar"]),
-            jnp.asarray(observation["prev_reward"]), key, self._deterministic)
+            self._params, self._carry, lidar, prev_reward, key, self._deterministic)
+        self._belief_inputs = (state_before, lidar, prev_reward)
         if self._adder is not None:
             self._pending = (observation, self._is_first,
                              np.stack([np.asarray(s[0]) for s in state_before]),
@@ -83,3 +88,20 @@ class Actor:
     @property
     def core_state(self):
         return self._carry
+
+    @property
+    def belief(self) -> np.ndarray | None:
+        """The belief (core_size,) that chose the last action; None before an episode's first.
+
+        For the LSTM it is the hidden state h of the carry, which is the cell's output; the
+        MLP core (-EDAL) keeps no state, so its output is recomputed from the last inputs.
+        """
+        if self._belief_inputs is None:
+            return None
+        if self._networks.config.memory == "lstm":
+            return np.asarray(self._carry[1][0])
+        if self._belief_step is None:
+            networks = self._networks
+            self._belief_step = jax.jit(lambda params, carry, lidar, reward: networks.torso_step(
+                params, carry, lidar[None], reward[None])[1][0])
+        return np.asarray(self._belief_step(self._params, *self._belief_inputs))

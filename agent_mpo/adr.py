@@ -106,8 +106,9 @@ class Orchestrator:
                 self.distribution.record(tuple(assignment.boundary), float(ct))
         moved = {}
         if self.mode == "adr" and self.reported % self.config.adr_update_every == 0:
-            for (name, side), change in self.distribution.update().items():
-                moved[f"{name}/{side}"] = [float(change[0]), float(change[1])]
+            for (name, side), (old, new) in self.distribution.update().items():
+                if old != new:  # update() also lists boundaries it evaluated and kept
+                    moved[f"{name}/{side}"] = [float(old), float(new)]
         return moved
 
     # ---- logging and checkpoints --------------------------------------------------------

@@ -20,6 +20,9 @@ EVAL_SEED_BASE = 900_000_000
 
 REFERENCE_POLICIES = ("random", "oracle", "follower", "remember")
 
+# The paper's trial length: the expert is present for the first 900 steps of an episode.
+TRIAL_STEPS = 900
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicySpec:
@@ -50,10 +53,17 @@ class Settings:
     seed_base: int = EVAL_SEED_BASE
     progress: bool = True          # progress bars on stderr
     recordings_per_section: int = 2
+    # The paper's trial: 900 steps; its episodes are two trials (1800 steps), the expert
+    # present for the first. Every section scales its episodes with it (tests shrink it).
+    trial_steps: int = TRIAL_STEPS
 
     def __post_init__(self):
         if self.workers < 1:
             raise ValueError(f"workers={self.workers!r} must be >= 1")
+        if isinstance(self.trial_steps, bool) or not isinstance(self.trial_steps, int) \
+                or not 1 <= self.trial_steps <= TRIAL_STEPS:
+            raise ValueError(f"trial_steps={self.trial_steps!r} must be an integer in "
+                             f"[1, {TRIAL_STEPS}] (the paper's trial is {TRIAL_STEPS} steps)")
         if self.recordings_per_section < 0:
             raise ValueError(f"recordings_per_section={self.recordings_per_section!r} must be >= 0")
 
