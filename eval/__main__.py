@@ -1,0 +1,183 @@
+"""`python -m eval`: the evaluation report and each of its sections.
+
+    python -m eval report --checkpoint runs/medal --out reports/medal
+    python -m eval report --policy remember --out reports/remember --quick
+    python -m eval ct --policy follower --out reports/follower_ct --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from eval.common import EVAL_SEED_BASE, REFERENCE_POLICIES, TRIAL_STEPS, Settings
+from eval.parallel import default_workers
+from eval.report import SECTIONS, SECTION_MODULES, build_report, load_section
+from goalcycle_suite.probes import PROBE_SEED_MIN
+
+SEED_ROOM = 1_000_000          # seeds the sections may draw above --seed-base
+MAX_SEED_BASE = PROBE_SEED_MIN - SEED_ROOM
+
+SECTION_HELP = {
+    "ct": "cultural transmission on the probe sets (human-proxy and bot experts)",
+    "recall": "score per 900-step trial after the expert has dropped out",
+    "generalisation": "normalised score over world, game and expert space",
+    "fidelity": "the two-option test and the paper's trajectory conditions",
+    "neural": "linear probes of the agent's beliefs: social and goal neurons",
+}
+
+
+def _integer(flag: str, low: int, high: int | None = None):
+    def parse(text: str) -> int:
+        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not an integer; {flag} takes an integer {allowed}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"{value} is out of range; {flag} takes an "
+                                             f"integer {allowed}")
+        return value
+    return parse
+
+
+def _names(flag: str, allowed: tuple[str, ...]):
+    def parse(text: str) -> tuple[str, ...]:
+        names = tuple(n.strip() for n in text.split(",") if n.strip())
+        if not names:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} names nothing; {flag} takes a comma-separated list of "
+                f"{', '.join(allowed)}")
+        for name in names:
+            if name not in allowed:
+                raise argparse.ArgumentTypeError(
+                    f"{name!r} (in {text!r}) is not allowed; {flag} takes a comma-separated "
+                    f"list of {', '.join(allowed)}")
+        if len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(f"{text!r} names a value twice; {flag} takes "
+                                             f"each of {', '.join(allowed)} at most once")
+        return names
+    return parse
+
+
+def _checkpoint(text: str) -> str:
+    if not os.path.exists(text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: no such file or folder; --checkpoint takes an agent checkpoint "
+            "file (checkpoint_*.safetensors) or a training logdir")
+    return text
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    who = parser.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", metavar="PATH", type=_checkpoint,
+                     help="an agent checkpoint file or a training logdir (its newest good "
+                          "checkpoint); the agent acts with its policy's mean")
+    who.add_argument("--policy", choices=REFERENCE_POLICIES,
+                     help="a reference policy instead of an agent: random, oracle (solo, knows "
+                          "the order), follower (follows, no memory), remember "
+                          "(follow-and-remember)")
+    parser.add_argument("--out", metavar="DIR", required=True,
+                        help="output folder: report.md, report.html, report.json, figures/, "
+                             "recordings/ (created; files in it are overwritten)")
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke size: one or two worlds per table cell, 2x2 grids, short "
+                             "recordings (about a minute for a reference policy on one core)")
+    parser.add_argument("--workers", metavar="N", type=_integer("--workers", 1),
+                        default=default_workers(),
+                        help="episodes run in N processes; results do not depend on N "
+                             f"(default: every available core, here {default_workers()})")
+    parser.add_argument("--baselines", metavar="LIST", type=_names("--baselines", REFERENCE_POLICIES),
+                        default=(),
+                        help="comma-separated reference policies to evaluate beside the policy "
+                             f"and compare in every table ({', '.join(REFERENCE_POLICIES)})")
+    parser.add_argument("--seed-base", metavar="N", type=_integer("--seed-base", 0, MAX_SEED_BASE),
+                        default=EVAL_SEED_BASE,
+                        help=f"first held-out world seed (default {EVAL_SEED_BASE}); the "
+                             f"sections draw up to {SEED_ROOM:,} seeds above it, all below the "
+                             f"probes' reserved range ({PROBE_SEED_MIN:,} on)")
+    parser.add_argument("--trial-steps", metavar="N", type=_integer("--trial-steps", 1, TRIAL_STEPS),
+                        default=TRIAL_STEPS,
+                        help=f"steps per trial (default the paper's {TRIAL_STEPS}); every "
+                             "episode is a number of trials, so smaller values shrink all of "
+                             "them (smoke tests)")
+    parser.add_argument("--recordings", metavar="N", type=_integer("--recordings", 0),
+                        default=2, help="recorded episodes (MCAP) per section (default 2)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m eval",
+        description="Evaluate an agent checkpoint or a reference policy on GoalCycle3D: "
+                    "the paper's CT on probe tasks, recall, generalisation, fidelity and "
+                    "neural probes, written as a Markdown/HTML report with JSON numbers, "
+                    "PNG figures and MCAP recordings.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    report = commands.add_parser(
+        "report", help="every section (or --sections) in one report",
+        description="Run the chosen sections and write one report.")
+    _add_common(report)
+    report.set_defaults(command_parser=report)
+    report.add_argument("--sections", metavar="LIST", type=_names("--sections", SECTIONS),
+                        default=SECTIONS,
+                        help=f"comma-separated sections to run, in order (default all: "
+                             f"{', '.join(SECTIONS)}); a section whose module is not in this "
+                             "checkout is skipped with a note")
+    for name in SECTIONS:
+        sub = commands.add_parser(name, help=SECTION_HELP[name],
+                                  description=f"The {name} section alone: "
+                                              f"{SECTION_HELP[name]}.")
+        _add_common(sub)
+        sub.set_defaults(command_parser=sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        parser.exit(2, "\npython -m eval: error: name a command: report or one of "
+                       f"{', '.join(SECTIONS)}\n")
+    command = args.command_parser
+    if args.command == "report":
+        sections = args.sections
+    else:
+        if load_section(args.command) is None:
+            command.error(f"section {args.command!r} is not available: its module "
+                          f"{SECTION_MODULES[args.command]} (eval/{args.command}.py) is not "
+                          "in this checkout")
+        sections = (args.command,)
+    if args.policy is not None and args.policy in args.baselines:
+        command.error(f"--baselines {','.join(args.baselines)}: {args.policy!r} is the policy "
+                      f"under test; choose baselines from the others of "
+                      f"{', '.join(REFERENCE_POLICIES)}")
+    from eval import policies
+    try:
+        policy = policies.from_arguments(args.checkpoint, args.policy)
+        settings = Settings(quick=args.quick, workers=args.workers, seed_base=args.seed_base,
+                            progress=not args.no_progress, recordings_per_section=args.recordings,
+                            trial_steps=args.trial_steps)
+    except ValueError as error:
+        command.error(str(error))
+    if policy.kind == "checkpoint":
+        try:
+            policies.factory(policy)  # load it here, so a bad file fails with its name
+        except Exception as error:  # noqa: BLE001 - any failure to load is the user's input
+            command.error(f"--checkpoint {args.checkpoint!r}: not a readable agent checkpoint "
+                          f"({type(error).__name__}: {error})")
+    report = build_report(policy, settings, args.out, sections, args.baselines)
+    print(f"report: {os.path.join(args.out, report['files']['markdown'])}")
+    if report["files"]["html"]:
+        print(f"html:   {os.path.join(args.out, report['files']['html'])}")
+    print(f"json:   {os.path.join(args.out, report['files']['json'])}")
+    for name, why in report["skipped"].items():
+        print(f"not run: {name} ({why})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
