@@ -28,20 +28,16 @@ class EpisodeSpec:
     """What one episode is: a suite task, its task_kwargs (with the "random" seed).
 
     marks: steps after which every player's score is read (the last step always is).
-    hide_after: co-players are hidden after this step whatever the dropout scheme says
-      (the expert-space grid: probabilistic dropout for the first trial, then gone).
     record: an MCAP path to record the episode to (goalcycle_suite.recording).
     """
 
     task: str
     task_kwargs: tuple[tuple[str, Any], ...]
     marks: tuple[int, ...] = ()
-    hide_after: int | None = None
     record: str | None = None
 
     def __init__(self, task: str, task_kwargs: Mapping[str, Any] | Sequence[tuple[str, Any]],
-                 marks: Sequence[int] = (), hide_after: int | None = None,
-                 record: str | None = None):
+                 marks: Sequence[int] = (), record: str | None = None):
         items = dict(task_kwargs)
         if "random" not in items or isinstance(items["random"], bool) \
                 or not isinstance(items["random"], int):
@@ -50,7 +46,6 @@ class EpisodeSpec:
         object.__setattr__(self, "task", task)
         object.__setattr__(self, "task_kwargs", tuple(sorted(items.items())))
         object.__setattr__(self, "marks", tuple(sorted({int(m) for m in marks})))
-        object.__setattr__(self, "hide_after", None if hide_after is None else int(hide_after))
         object.__setattr__(self, "record", record)
         params = self.params  # validates the task and every field now, not in a worker
         for mark in self.marks:
@@ -74,9 +69,8 @@ class EpisodeSpec:
 
     def replace(self, **changes: Any) -> "EpisodeSpec":
         """A copy with task_kwargs entries changed (keys of TaskParams) or fields (marks,
-        hide_after, record, task)."""
-        fields = {"task": self.task, "marks": self.marks, "hide_after": self.hide_after,
-                  "record": self.record}
+        record, task)."""
+        fields = {"task": self.task, "marks": self.marks, "record": self.record}
         kwargs = self.kwargs
         for key, value in changes.items():
             if key in fields:
@@ -117,35 +111,6 @@ class EpisodeResult:
         return dict(self.scores)[self.length]
 
 
-class _HiddenAfter:
-    """A dropout schedule that follows another one, then hides the co-players for good."""
-
-    def __init__(self, schedule, last_visible_step: int):
-        self._schedule = schedule
-        self._last = int(last_visible_step)
-
-    def initial_visible(self) -> bool:
-        return self._schedule.initial_visible() and self._last > 0
-
-    def next_visible(self, step: int) -> bool:
-        visible = self._schedule.next_visible(step)  # the wrapped stream draws as before
-        return visible and step <= self._last
-
-
-def hide_coplayers_after(env, last_visible_step: int) -> None:
-    """Co-players hidden after `last_visible_step` in the episode `env` has just begun.
-
-    goalcycle_suite's "half" scheme does this with `dropout_step`; the "probabilistic"
-    scheme has no end, so the expert-space grid wraps the task's schedule here.
-    """
-    task = env.task
-    schedule = getattr(task, "_dropout", None)
-    if schedule is None or not hasattr(schedule, "next_visible"):
-        raise RuntimeError("cannot hide the co-players after a step: GoalCycleTask keeps no "
-                           "dropout schedule `_dropout` (goalcycle_suite changed?)")
-    task._dropout = _HiddenAfter(schedule, last_visible_step)
-
-
 def build_env(spec: EpisodeSpec):
     return suite.load(suite.DOMAIN, spec.task, task_kwargs=spec.kwargs)
 
@@ -169,8 +134,6 @@ def play(policy: PolicySpec, spec: EpisodeSpec) -> EpisodeResult:
         length = env.task.params.episode_length
         marks = set(spec.marks) | {length}
         timestep = env.reset()
-        if spec.hide_after is not None:
-            hide_coplayers_after(env, spec.hide_after)
         actor.observe_first(timestep)
         scores, visible_steps, last_visible, step = [], 0, 0, 0
         while not timestep.last():

@@ -288,9 +288,9 @@ def jobs(config: GeneralisationConfig, settings: Settings) -> list[Job]:
                 for k in range(config.seeds):
                     kwargs = _base(settings, seed("expert", k), bot_speed=float(speed),
                                    dropout="probabilistic", dropout_probability=float(p))
-                    kwargs.pop("dropout_step")
+                    # dropout_step (= one trial, from _base) ends the flipping: then gone.
                     out.append(Job("expert", (float(speed), float(p)),
-                                   EpisodeSpec("five_goals", kwargs, marks, hide_after=trial)))
+                                   EpisodeSpec("five_goals", kwargs, marks)))
         for noise in config.noises:
             for k in range(config.seeds):
                 kwargs = _base(settings, seed("expert", k), bot_speed=REFERENCE_EXPERT["bot_speed"],
@@ -399,9 +399,7 @@ def _record(policy, settings, job_list, out_dir) -> list[str]:
         spec = job.spec
         if settings.quick:
             short = min(settings.trial_steps, 150)
-            spec = spec.replace(episode_length=2 * short, marks=(),
-                                **({"hide_after": short} if spec.hide_after is not None
-                                   else {"dropout_step": short}))
+            spec = spec.replace(episode_length=2 * short, marks=(), dropout_step=short)
         key = "_".join(f"{k:g}" if isinstance(k, float) else str(k) for k in job.key)
         out.append((policy, spec.replace(record=record_path(
             out_dir, f"generalisation_{job.space}_{key}_seed{spec.seed}"))))

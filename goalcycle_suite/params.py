@@ -51,8 +51,10 @@ class TaskParams:
       bot_noise: probability per step that the bot takes a random action.
       dropout: "no", "full", "half" or "probabilistic" expert dropout.
       dropout_probability: per-step flip probability of the "probabilistic" scheme.
-      dropout_step: the "half" scheme's last visible step; None means floor(N / 2), N
-        the episode length (the recall and neural-probe analyses move it).
+      dropout_step: the last step co-players can be visible: the "half" scheme's
+        switch (None: floor(N / 2), N the episode length) and, for "probabilistic", the
+        end of the flipping (None: no end); "no" and "full" ignore it. The recall,
+        generalisation and neural-probe analyses set it.
       replay_path: the MCAP recording a "replay" co-player plays back (the world is
         rebuilt from it); replay_player: which recorded player it replays.
     """

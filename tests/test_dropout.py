@@ -101,3 +101,14 @@ def test_dropout_step_is_checked_against_the_episode_length():
     with pytest.raises(ValueError, match="dropout_step=1.5"):
         TaskParams(dropout="half", dropout_step=1.5)
     assert TaskParams(dropout="half", episode_length=3600, dropout_step=900).dropout_step == 900
+
+
+def test_probabilistic_with_a_dropout_step_flips_then_hides_for_good():
+    n, last, p = 2000, 700, 0.05
+    plain = DropoutSchedule("probabilistic", n, p, np.random.default_rng(5))
+    ended = DropoutSchedule("probabilistic", n, p, np.random.default_rng(5), last_visible_step=last)
+    a = [plain.next_visible(t) for t in range(1, n + 1)]
+    b = [ended.next_visible(t) for t in range(1, n + 1)]
+    assert b[:last] == a[:last]           # the same flips up to the dropout step
+    assert not any(b[last:]) and any(a[last:])
+    assert 0 < sum(b[:last]) < last       # it did flip before

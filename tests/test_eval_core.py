@@ -108,12 +108,12 @@ def test_results_do_not_depend_on_the_number_of_workers():
     assert one[0].visible_steps == 100
 
 
-def test_hide_after_ends_probabilistic_dropout():
+def test_a_dropout_step_ends_probabilistic_dropout():
     spec = EpisodeSpec("five_goals", {"random": 900_040_000, "episode_length": 300,
                                       "dropout": "probabilistic", "dropout_probability": 0.0},
                        marks=(150,))
     assert play(ref("random"), spec).last_visible_step == 300
-    hidden = play(ref("random"), spec.replace(hide_after=150))
+    hidden = play(ref("random"), spec.replace(dropout_step=150))
     assert hidden.last_visible_step == 150 and hidden.visible_steps == 150
 
 

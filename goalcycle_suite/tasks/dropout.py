@@ -6,7 +6,8 @@ and `next_visible(t)` is the state during and after step t. The paper's schemes:
   "full"          never visible;
   "half"          visible for t <= floor(N / 2), N the episode length (or for
                   t <= dropout_step when the task sets one);
-  "probabilistic" starts visible and flips with probability p at every step.
+  "probabilistic" starts visible and flips with probability p at every step (and,
+                  when the task sets a dropout_step, is hidden for good after it).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ class DropoutSchedule:
             raise ValueError(f"dropout={scheme!r} is not one of {DROPOUT_SCHEMES}")
         self.scheme = scheme
         self._half = episode_length // 2 if last_visible_step is None else last_visible_step
+        self._last_visible_step = last_visible_step
         self._probability = probability
         self._rng = rng
         self._visible = self.initial_visible()
@@ -34,8 +36,11 @@ class DropoutSchedule:
         if self.scheme == "half":
             self._visible = step <= self._half
         elif self.scheme == "probabilistic":
+            # The flip is drawn at every step, so a dropout_step does not shift the stream.
             if self._rng.random() < self._probability:
                 self._visible = not self._visible
+            if self._last_visible_step is not None and step > self._last_visible_step:
+                return False
         return self._visible
 
 

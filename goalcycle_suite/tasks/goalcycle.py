@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+import os
+
 from typing import Sequence
 
 import mujoco
@@ -48,10 +51,22 @@ def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
             for _ in range(params.num_coplayers)]
 
 
+@functools.lru_cache(maxsize=16)
+def _read_replay(path: str, mtime_ns: int, size: int):
+    # Keyed on the file's identity, so a rewritten recording is read again. Trajectories
+    # hold read-only arrays, so one copy can serve every episode that replays it.
+    from goalcycle_suite.recording import read_trajectory
+    return read_trajectory(path)
+
+
 def load_replay(params: TaskParams):
     """The recording a "replay" task plays back, checked against the task's world and game."""
-    from goalcycle_suite.recording import read_trajectory
-    trajectory = read_trajectory(params.replay_path)
+    path = os.path.realpath(params.replay_path)
+    try:
+        stat = os.stat(path)
+    except OSError as error:
+        raise ValueError(f"replay_path={params.replay_path!r}: cannot read it ({error})") from error
+    trajectory = _read_replay(path, stat.st_mtime_ns, stat.st_size)
     mismatched = [f"{name}: task {getattr(params, name)!r}, recording {getattr(trajectory.params, name)!r}"
                   for name in TaskParams.WORLD_AND_GAME_FIELDS
                   if getattr(params, name) != getattr(trajectory.params, name)]
