@@ -1,0 +1,878 @@
+"""Distributed training on Ray: `python agent_mpo/run.py --distributed ray --num-actors K`.
+
+The embedded mode's pieces as Ray actors (the paper's "Training framework": Inferrers,
+a replay buffer, a Learner and the Orchestrator):
+
+  EnvWorker x K    (1 CPU each) steps --envs-per-actor environments round-robin, acting
+                   on CPU with parameters fetched from the learner every
+                   PARAMETER_REFRESH_STEPS steps (only when a newer set was published);
+                   cuts the experience into sequences (SequenceAdder) and ships them to
+                   replay in one batch per chunk; after each parameter set's episodes,
+                   runs the three training-CT episodes and reports them to the orchestrator.
+  ReplayActor      (0 CPUs) a SequenceReplay, with the learner's rate limits (minimum
+                   size, samples per insert).
+  LearnerActor     (1 CPU; 1 GPU where the cluster has one) a Learner stepping in its own
+                   thread; it keeps PREFETCH_BATCHES sample requests in flight so that it
+                   does not wait on round trips to replay, and publishes its parameters
+                   every param_sync_period updates (one object-store copy per version).
+  OrchestratorActor (0 CPUs) wraps agent_mpo.adr.Orchestrator (task sets, ADR, training
+                   CT) and keeps the ADR moves until the driver logs them.
+
+The driver (run.py's process) hands steps out to the workers in chunks (each worker has up
+to two chunks queued, so it never idles between them) and counts the steps of finished
+chunks only, so `--steps` is exact and the counters match what reached replay. A worker
+whose process dies (its chunk fails with RayActorError) is replaced by a new one, seeded
+differently; its unfinished chunks' steps are handed out again. The driver shows the
+progress bar, writes run.py's log rows, and checkpoints with checkpoint.save in the
+embedded mode's format (so either mode resumes the other's runs).
+
+Parameters and batches cross between processes as numpy arrays. Every actor states its
+CPUs; each process runs XLA single-threaded (XLA_FLAGS) and environment workers run JAX on
+CPU only (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
+<logdir>/ray (a short folder under /tmp, linked from there, when the path is too long for
+Unix sockets) and every Ray process listens on 127.0.0.1 only: see init_ray().
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import warnings
+from typing import Any
+
+import jax
+import numpy as np
+
+from agent_mpo import checkpoint
+from agent_mpo.config import MPOConfig
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+WORKER_CPUS = 1
+LEARNER_CPUS = 1
+REPLAY_CPUS = 0
+ORCHESTRATOR_CPUS = 0
+
+CHUNK_STEPS_PER_ENV = 200       # environment steps per run() call, per environment
+QUEUED_CHUNKS = 2               # run() calls queued per worker
+PARAMETER_REFRESH_STEPS = 100   # a worker's steps between checks for new parameters
+PREFETCH_BATCHES = 2            # learner sample requests in flight
+MAX_CONSECUTIVE_DEATHS = 3      # a worker that dies this often without a finished chunk stops the run
+STOP_TIMEOUT_S = 60.0           # how long shutdown waits for the workers' last chunks
+
+# Ray's sockets live at <temp>/session_<YYYY-MM-DD_HH-MM-SS_ffffff>_<pid>/sockets/plasma_store
+# and a Unix socket path holds at most 107 bytes.
+UNIX_SOCKET_LIMIT = 107
+_SOCKET_SUFFIX = len("/session_2026-01-01_00-00-00_000000_4194304/sockets/plasma_store")
+
+
+# ---- Ray start-up --------------------------------------------------------------------------
+
+def ray_temp_dir(logdir: str) -> tuple[str, str | None]:
+    """(Ray's temp folder for a run in `logdir`, a note when it could not go under it).
+
+    <logdir>/ray when its socket paths fit; otherwise a fresh folder under /tmp, linked
+    from <logdir>/ray where that name is free."""
+    wanted = os.path.join(os.path.abspath(logdir), "ray")
+    if os.path.islink(wanted):
+        os.remove(wanted)  # a link from an earlier run's fallback
+    if len(os.fsencode(wanted)) + _SOCKET_SUFFIX <= UNIX_SOCKET_LIMIT:
+        os.makedirs(wanted, exist_ok=True)
+        return wanted, None
+    short = tempfile.mkdtemp(prefix="goalcycle_ray_", dir="/tmp")
+    linked = ""
+    if not os.path.exists(wanted):
+        os.makedirs(os.path.dirname(wanted), exist_ok=True)
+        os.symlink(short, wanted)
+        linked = f" (linked from {wanted})"
+    note = (f"note: {wanted} is too long for Ray's Unix sockets ({len(os.fsencode(wanted))} "
+            f"characters; at most {UNIX_SOCKET_LIMIT - _SOCKET_SUFFIX} fit): Ray's temporary "
+            f"files and logs go to {short}{linked}")
+    return short, note
+
+
+def _import_ray_loopback_only():
+    """Imports ray so that a local start binds 127.0.0.1 only.
+
+    Ray 2.60's gRPC servers (GCS, raylet, object manager, every worker) bind the node's
+    IP address, and ray.init(_node_ip_address="127.0.0.1") is resolved to the machine's
+    external address; only Ray's single-node mode (RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0,
+    the default on macOS and Windows) takes 127.0.0.1 as the node's address, and then
+    the GCS, raylet, workers, dashboard agent, runtime-env agent and metrics servers all
+    listen on 127.0.0.1. The variable is read when ray is imported and inherited by the
+    processes ray.init starts."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    import ray
+    from ray._private import ray_constants
+    # Already imported before the variable was set (e.g. by a test): the same switch.
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    return ray
+
+
+def _restore_ray_cluster_mode(previous: str | None) -> None:
+    """After a local start (its processes have their environment): a later ray.init in
+    this process, e.g. to a cluster, behaves as usual again."""
+    from ray._private import ray_constants
+    if previous is None:
+        os.environ.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+    else:
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = previous
+    ray_constants.ENABLE_RAY_CLUSTER = ray_constants.env_bool(
+        ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR, not ray_constants.IS_WINDOWS_OR_OSX)
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None,
+             temp_dir: str | None = None) -> bool:
+    """Starts Ray on this machine (address None) or connects to a cluster; returns whether
+    this call started or connected it (False: Ray was already initialised in this process,
+    which is then used as it is and left running).
+
+    A local start: `num_cpus` logical CPUs, no dashboard, log files in `temp_dir` (not
+    streamed to the console), every socket on 127.0.0.1, token authentication (Ray 2.60's
+    default for local clusters; its token is kept in ~/.ray/auth_token)."""
+    if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        return False
+    if address is None:
+        if temp_dir is not None and not os.path.isabs(temp_dir):
+            raise ValueError(f"temp_dir={temp_dir!r} must be an absolute path (Ray's rule)")
+        previous = os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")
+        ray = _import_ray_loopback_only()
+        try:
+            with warnings.catch_warnings():
+                # Ray starts its processes with fork+exec; JAX's threads are not touched.
+                warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                        category=RuntimeWarning)
+                ray.init(num_cpus=num_cpus, include_dashboard=False, dashboard_host="127.0.0.1",
+                         _node_ip_address="127.0.0.1", _temp_dir=temp_dir, log_to_driver=False,
+                         logging_level=logging.WARNING,
+                         # Our actors have their own environments: idle task workers
+                         # started ahead of time would only compete for the cores.
+                         _system_config={"enable_worker_prestart": False,
+                                         "prestart_worker_first_driver": False})
+        finally:
+            _restore_ray_cluster_mode(previous)
+    else:
+        import ray
+        ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING,
+                 # The cluster's nodes get this checkout's packages (their Python
+                 # dependencies must be installed there).
+                 runtime_env={"py_modules": [os.path.join(REPO_ROOT, "agent_mpo"),
+                                             os.path.join(REPO_ROOT, "goalcycle_suite")]})
+    return True
+
+
+def cpus_needed(num_actors: int) -> int:
+    return num_actors * WORKER_CPUS + LEARNER_CPUS + REPLAY_CPUS + ORCHESTRATOR_CPUS
+
+
+def local_num_cpus(requested: int | None, num_actors: int) -> tuple[int, str | None]:
+    """The logical CPUs a local Ray gets, and a note when that oversubscribes the machine.
+
+    --num-cpus below what the actors state is an error (they would never be scheduled);
+    without --num-cpus Ray gets the machine's CPUs or, if fewer, what the actors need."""
+    needed = cpus_needed(num_actors)
+    if requested is not None:
+        if requested < needed:
+            raise ValueError(
+                f"--num-cpus={requested} is fewer than the {needed} CPUs the actors state "
+                f"({num_actors} environment workers x {WORKER_CPUS} + learner {LEARNER_CPUS}); "
+                f"allowed: --num-cpus >= {needed}, or fewer --num-actors")
+        return requested, None
+    machine = os.cpu_count() or 1
+    if machine >= needed:
+        return machine, None
+    return needed, (f"note: {num_actors} environment workers and the learner state {needed} "
+                    f"CPUs and this machine has {machine}: Ray is given {needed} logical "
+                    "CPUs, and the processes share the cores")
+
+
+def _actor_env(jax_platforms: str | None) -> dict[str, str]:
+    """Environment variables for an actor's process."""
+    env = {"XLA_FLAGS": os.environ.get("XLA_FLAGS", SINGLE_THREAD_XLA),
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa"),
+           "PYTHONPATH": os.pathsep.join(
+               p for p in (REPO_ROOT, os.environ.get("PYTHONPATH", "")) if p)}
+    if jax_platforms is not None:
+        env["JAX_PLATFORMS"] = jax_platforms
+    cache = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if cache:  # compiled executables shared with the driver's cache
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(
+            jax.config.jax_persistent_cache_min_compile_time_secs)
+    return env
+
+
+def worker_seed(seed: int, index: int, incarnation: int, slot: int) -> int:
+    """The acting seed of one environment slot: a restarted worker (next incarnation)
+    samples differently from the one it replaces."""
+    return int(np.random.SeedSequence([seed, index, incarnation, slot, 0xD157]).generate_state(1)[0])
+
+
+# ---- the actors' code (plain classes; ray.remote wraps them in _remote_classes) ---------------
+
+class _Stopped(Exception):
+    """A stop request reached a worker or the learner."""
+
+
+class _Outbox:
+    """A SequenceAdder's replay: keeps the sequences until the worker ships them."""
+
+    def __init__(self, length: int):
+        self.length = length
+        self.sequences: list[dict[str, np.ndarray]] = []
+        self.states: list[np.ndarray] = []
+
+    def insert(self, sequence, initial_state) -> None:
+        self.sequences.append(sequence)
+        self.states.append(np.asarray(initial_state, np.float32))
+
+    def drain(self):
+        """(fields stacked as (N, T, ...), states (N, 2, core)), or None if empty."""
+        if not self.sequences:
+            return None
+        out = ({name: np.stack([s[name] for s in self.sequences]) for name in self.sequences[0]},
+               np.stack(self.states))
+        self.sequences, self.states = [], []
+        return out
+
+
+class ReplayActor:
+    """The replay actor: a SequenceReplay with the learner's rate limits."""
+
+    def __init__(self, config_json: dict, seed: int):
+        from agent_mpo.replay import SequenceReplay
+        config = MPOConfig.from_json(config_json)
+        self._config = config
+        self._replay = SequenceReplay(config.replay_capacity, config.unroll_length,
+                                      config.core_size, seed=seed)
+        self._sampled = 0   # sequences handed to the learner
+
+    def insert(self, fields: dict[str, np.ndarray], states: np.ndarray) -> int:
+        for i in range(len(states)):
+            self._replay.insert({name: array[i] for name, array in fields.items()}, states[i])
+        return len(states)
+
+    def sample(self, batch_size: int):
+        """A batch, or None while replay holds fewer than min_replay_size sequences or the
+        learner is ahead of samples_per_insert."""
+        config = self._config
+        if len(self._replay) < config.min_replay_size:
+            return None
+        if config.samples_per_insert > 0 and (
+                self._sampled + batch_size > config.samples_per_insert * self._replay.inserted):
+            return None
+        self._sampled += batch_size
+        return self._replay.sample(batch_size)
+
+    def stats(self) -> dict[str, int]:
+        return {"size": len(self._replay), "inserted": self._replay.inserted,
+                "sampled": self._sampled}
+
+
+class _ReplayFeed:
+    """What the Learner samples from: batches from the replay actor, PREFETCH_BATCHES
+    requests in flight so that an update rarely waits for a round trip."""
+
+    def __init__(self, replay, batch_size: int, stop: threading.Event, depth: int = PREFETCH_BATCHES):
+        self._replay, self._batch_size, self._stop, self._depth = replay, batch_size, stop, depth
+        self._pending: collections.deque = collections.deque()
+        self._ready = None
+        self._lock = threading.Lock()
+
+    def wait(self) -> bool:
+        """Blocks until a batch is at hand; False if the learner was stopped first."""
+        import ray
+        with self._lock:
+            while self._ready is None:
+                if self._stop.is_set():
+                    return False
+                while len(self._pending) < self._depth:
+                    self._pending.append(self._replay.sample.remote(self._batch_size))
+                ready, _ = ray.wait([self._pending[0]], timeout=0.1)
+                if not ready:
+                    continue
+                result = ray.get(self._pending.popleft())
+                if result is None:      # not enough data yet, or rate-limited
+                    time.sleep(0.02)
+                    continue
+                self._ready = result
+            return True
+
+    def sample(self, batch_size: int):
+        if batch_size != self._batch_size:
+            raise ValueError(f"batch_size={batch_size} differs from the feed's {self._batch_size}")
+        if not self.wait():
+            raise _Stopped
+        with self._lock:
+            batch, self._ready = self._ready, None
+        return batch
+
+
+class LearnerActor:
+    """The learner actor: a Learner stepping in a thread; parameters published as numpy."""
+
+    def __init__(self, config_json: dict, seed: int, state, replay):
+        from agent_mpo.learner import Learner, init_state
+        from agent_mpo.networks import Networks
+        config = MPOConfig.from_json(config_json)
+        self._config = config
+        networks = Networks(config, action_dim=5)
+        if state is None:
+            state = jax.jit(init_state, static_argnums=0)(networks, jax.random.PRNGKey(seed))
+        else:
+            state = jax.device_put(state)
+        self._stop = threading.Event()
+        self._feed = _ReplayFeed(replay, config.batch_size, self._stop)
+        self._learner = Learner(networks, self._feed, state=state)
+        self._state_lock = threading.Lock()   # an update vs a state fetch
+        self._publish_lock = threading.Lock()
+        self._version = 0
+        self._put_version, self._put_ref = -1, None
+        self._error: str | None = None
+        self._thread = threading.Thread(target=self._loop, name="learner", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if not self._feed.wait():
+                    break
+                with self._state_lock:
+                    self._learner.step()
+                if self._learner.steps % self._config.param_sync_period == 0:
+                    self._learner.publish()
+                    with self._publish_lock:
+                        self._version += 1
+        except _Stopped:
+            pass
+        except Exception:  # noqa: BLE001  reported to the driver by status()
+            self._error = traceback.format_exc()
+
+    def get_variables(self, known_version: int):
+        """None if `known_version` is current, else (version, [ref to numpy parameters])."""
+        import ray
+        with self._publish_lock:
+            if known_version == self._version:
+                return None
+            if self._put_version != self._version:
+                self._put_ref = ray.put(self._learner.get_variables())
+                self._put_version = self._version
+            return self._version, [self._put_ref]
+
+    def status(self) -> dict[str, Any]:
+        if self._error is not None:
+            raise RuntimeError(f"the learner failed:\n{self._error}")
+        return {"steps": self._learner.steps,
+                "metrics": {k: float(v) for k, v in self._learner.last_metrics.items()}}
+
+    def get_state(self):
+        """The whole training state as numpy (for checkpoint.save)."""
+        with self._state_lock:
+            return jax.device_get(self._learner.state)
+
+    def stop(self) -> int:
+        self._stop.set()
+        self._thread.join(timeout=STOP_TIMEOUT_S)
+        return self._learner.steps
+
+
+class OrchestratorActor:
+    """The orchestrator actor: agent_mpo.adr.Orchestrator, plus the ADR moves not yet logged."""
+
+    def __init__(self, config_json: dict, seed: int, state: dict | None):
+        from agent_mpo.adr import Orchestrator
+        self._orchestrator = Orchestrator(MPOConfig.from_json(config_json), seed)
+        if state is not None:
+            self._orchestrator.load_state_dict(state)
+        self._moved: list[dict] = []
+
+    def next_assignment(self):
+        return self._orchestrator.next_assignment()
+
+    def report(self, assignment, ct) -> dict:
+        moved = self._orchestrator.report(assignment, ct)
+        if moved:
+            self._moved.append(moved)
+        return moved
+
+    def poll(self) -> tuple[dict[str, float], list[dict]]:
+        """(scalars for the log, boundary moves since the last poll)."""
+        moved, self._moved = self._moved, []
+        return self._orchestrator.scalars(), moved
+
+    def state_dict(self) -> dict:
+        return self._orchestrator.state_dict()
+
+
+@dataclasses.dataclass
+class _EnvSlot:
+    actor: Any
+    adder: Any
+    assignment: Any = None
+    env: Any = None
+    timestep: Any = None
+    completed: int = 0      # episodes of the assignment finished
+    score: float = 0.0
+
+
+class EnvWorker:
+    """An environment worker actor: steps its environments round-robin in run() chunks."""
+
+    def __init__(self, config_json: dict, seed: int, index: int, incarnation: int, envs: int,
+                 replay, learner, orchestrator):
+        import ray
+
+        from agent_mpo.actor import Actor, make_policy_step
+        from agent_mpo.networks import Networks
+        from agent_mpo.replay import SequenceAdder
+        self._config = config = MPOConfig.from_json(config_json)
+        self._replay, self._learner, self._orchestrator = replay, learner, orchestrator
+        self._networks = Networks(config, action_dim=5)
+        self._policy_step = make_policy_step(self._networks)
+        self._stop = threading.Event()
+        self._seed, self._index, self._incarnation = seed, index, incarnation
+        version, (ref,) = ray.get(learner.get_variables.remote(-1))
+        self._version, self._params = version, jax.device_put(ray.get(ref))
+        self._variables_request = None
+        self._outbox = _Outbox(config.unroll_length)
+        self._slots = []
+        for slot in range(envs):
+            adder = SequenceAdder(self._outbox)
+            actor = Actor(self._networks, lambda: self._params, adder=adder,
+                          seed=worker_seed(seed, index, incarnation, slot),
+                          policy_step=self._policy_step)
+            self._slots.append(_EnvSlot(actor=actor, adder=adder))
+        self._next_slot = 0
+        self._steps = 0          # this incarnation's steps (for the refresh period)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def stop(self) -> None:
+        """Makes the running chunk return early (a training-CT episode is abandoned)."""
+        self._stop.set()
+
+    def _refresh(self) -> None:
+        """Swaps in the learner's newest parameters if a check has come back."""
+        import ray
+        if self._variables_request is None:
+            self._variables_request = self._learner.get_variables.remote(self._version)
+            return
+        ready, _ = ray.wait([self._variables_request], timeout=0)
+        if not ready:
+            return
+        result, self._variables_request = ray.get(self._variables_request), None
+        if result is not None:
+            version, (ref,) = result
+            self._params, self._version = jax.device_put(ray.get(ref)), version
+            for slot in self._slots:
+                slot.actor.update()
+
+    def run(self, steps: int) -> dict[str, Any]:
+        """`steps` training steps (fewer if stopped) over the slots in turn, the training
+        CT of every parameter set finished on the way; ships the sequences before
+        returning, so that the steps counted match the data in replay."""
+        import ray
+        out = {"steps": 0, "episodes": 0, "scores": [], "ct_steps": 0}
+        try:
+            while out["steps"] < steps and not self._stop.is_set():
+                slot = self._slots[self._next_slot]
+                self._next_slot = (self._next_slot + 1) % len(self._slots)
+                self._step(slot, out)
+        finally:
+            shipment = self._outbox.drain()
+            if shipment is not None:
+                ray.get(self._replay.insert.remote(*shipment))
+        return out
+
+    def _step(self, slot: _EnvSlot, out: dict) -> None:
+        import ray
+
+        from goalcycle_suite import suite
+        if slot.env is None:
+            slot.assignment = ray.get(self._orchestrator.next_assignment.remote())
+            slot.env = suite.load("goalcycle", self._config.task, task_kwargs={
+                "random": slot.assignment.world_seed, **slot.assignment.task_kwargs})
+            slot.completed, slot.timestep = 0, None
+        if slot.timestep is None or slot.timestep.last():
+            slot.timestep = slot.env.reset()
+            slot.actor.observe_first(slot.timestep)
+            slot.score = 0.0
+        action = slot.actor.select_action(slot.timestep.observation)
+        slot.timestep = slot.env.step(action)
+        slot.actor.observe(action, slot.timestep)
+        slot.score += float(slot.timestep.reward)
+        out["steps"] += 1
+        self._steps += 1
+        if self._steps % PARAMETER_REFRESH_STEPS == 0:
+            self._refresh()
+        if slot.timestep.last():
+            out["episodes"] += 1
+            out["scores"].append(slot.score)
+            slot.completed += 1
+            if slot.completed == slot.assignment.episodes:
+                self._training_ct(slot, out)
+
+    def _training_ct(self, slot: _EnvSlot, out: dict) -> None:
+        """The set's three training-CT episodes with the current parameters; reported."""
+        import ray
+
+        from agent_mpo.actor import Actor
+        from agent_mpo.adr import training_ct
+        assignment = slot.assignment
+        slot.env.close()
+        slot.env, slot.assignment = None, None
+        params = self._params
+        seed = worker_seed(self._seed, self._index, self._incarnation, 1000 + assignment.index)
+
+        def make_actor(env):
+            return _StoppableActor(Actor(self._networks, params, seed=seed,
+                                         policy_step=self._policy_step), self._stop, out)
+        try:
+            ct = training_ct(make_actor, self._config, assignment)
+        except _Stopped:
+            return  # the set is not reported
+        ray.get(self._orchestrator.report.remote(assignment, ct))
+
+
+class _StoppableActor:
+    """A training-CT actor: counts its steps (not training data) and stops with the worker."""
+
+    def __init__(self, actor, stop: threading.Event, out: dict):
+        self._actor, self._stop, self._out = actor, stop, out
+
+    def observe_first(self, timestep):
+        self._actor.observe_first(timestep)
+
+    def select_action(self, observation):
+        if self._stop.is_set():
+            raise _Stopped
+        self._out["ct_steps"] += 1
+        return self._actor.select_action(observation)
+
+    def observe(self, action, next_timestep):
+        self._actor.observe(action, next_timestep)
+
+
+def _remote_classes():
+    """The Ray actor classes (built after ray is imported, with their resources)."""
+    import ray
+    worker = ray.remote(num_cpus=WORKER_CPUS, max_restarts=0,
+                        concurrency_groups={"control": 1})(_with_control_group(EnvWorker))
+    replay = ray.remote(num_cpus=REPLAY_CPUS, max_restarts=0)(ReplayActor)
+    learner = ray.remote(num_cpus=LEARNER_CPUS, max_restarts=0)(LearnerActor)
+    orchestrator = ray.remote(num_cpus=ORCHESTRATOR_CPUS, max_restarts=0)(OrchestratorActor)
+    return worker, replay, learner, orchestrator
+
+
+def _with_control_group(cls):
+    """EnvWorker whose stop() and pid() run beside a running chunk (their own thread)."""
+    import ray
+
+    class ControlledEnvWorker(cls):
+        @ray.method(concurrency_group="control")
+        def stop(self):
+            return super().stop()
+
+        @ray.method(concurrency_group="control")
+        def pid(self):
+            return super().pid()
+
+    ControlledEnvWorker.__name__ = ControlledEnvWorker.__qualname__ = "EnvWorker"
+    return ControlledEnvWorker
+
+
+# ---- the driver ----------------------------------------------------------------------------
+
+@dataclasses.dataclass(eq=False)   # compared by identity
+class _WorkerHandle:
+    index: int
+    incarnation: int
+    handle: Any
+    pending: dict = dataclasses.field(default_factory=dict)   # run() ref -> steps granted
+    deaths: int = 0   # in a row, without a finished chunk
+
+
+class _Cluster:
+    """The driver's view of the actors; starts, restarts and stops them."""
+
+    def __init__(self, config: MPOConfig, args, state, orchestrator_state):
+        import ray
+        self._ray = ray
+        self.config, self.args = config, args
+        self.config_json = config.to_json()
+        worker_cls, replay_cls, learner_cls, orchestrator_cls = _remote_classes()
+        self._worker_cls = worker_cls
+        cpu_env = {"runtime_env": {"env_vars": _actor_env("cpu")}}
+        learner_gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
+        self.replay = replay_cls.options(**cpu_env).remote(
+            self.config_json, args.seed)
+        self.orchestrator = orchestrator_cls.options(**cpu_env).remote(
+            self.config_json, args.seed, orchestrator_state)
+        self.learner = learner_cls.options(
+            num_gpus=learner_gpus,
+            runtime_env={"env_vars": _actor_env(None if learner_gpus else "cpu")}).remote(
+            self.config_json, args.seed, None if state is None else ray.put(state), self.replay)
+        self.workers = [self._start_worker(i, 0) for i in range(args.num_actors)]
+        self.restarts = 0
+
+    def _start_worker(self, index: int, incarnation: int) -> _WorkerHandle:
+        # Named (in the job's namespace) so that a test or an operator can find one.
+        handle = self._worker_cls.options(
+            name=f"env_worker_{index}.{incarnation}",
+            runtime_env={"env_vars": _actor_env("cpu")}).remote(
+            self.config_json, self.args.seed, index, incarnation, self.args.envs_per_actor,
+            self.replay, self.learner, self.orchestrator)
+        return _WorkerHandle(index, incarnation, handle)
+
+    def restart(self, worker: _WorkerHandle, error: BaseException) -> _WorkerHandle:
+        """A new worker (the next incarnation, seeded differently) for a dead one."""
+        deaths = worker.deaths + 1
+        if deaths >= MAX_CONSECUTIVE_DEATHS:
+            raise RuntimeError(f"environment worker {worker.index} died {deaths} times in a row "
+                               f"without finishing a chunk of steps; the last error: {error}")
+        self._ray.kill(worker.handle, no_restart=True)
+        fresh = self._start_worker(worker.index, worker.incarnation + 1)
+        fresh.deaths = deaths
+        self.workers = [fresh if w is worker else w for w in self.workers]
+        self.restarts += 1
+        print(f"\nenvironment worker {worker.index} died ({type(error).__name__}); "
+              f"restarted as incarnation {fresh.incarnation}", file=sys.stderr)
+        return fresh
+
+    def kill_all(self) -> None:
+        for handle in [w.handle for w in self.workers] + [self.learner, self.replay,
+                                                          self.orchestrator]:
+            try:
+                self._ray.kill(handle, no_restart=True)
+            except (ValueError, self._ray.exceptions.RayError) as error:  # already gone
+                print(f"note: {error}", file=sys.stderr)
+
+
+def _load(config: MPOConfig, logdir: str, seed: int):
+    """(counters, learner state or None, orchestrator state or None) from --logdir's newest
+    good checkpoint: the embedded mode's Training.__init__, without building anything."""
+    from agent_mpo.learner import init_state
+    from agent_mpo.networks import Networks
+    networks = Networks(config, action_dim=5)
+    template = jax.eval_shape(lambda k: init_state(networks, k), jax.random.PRNGKey(seed))
+    counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
+    restored = checkpoint.load_latest(logdir, template)
+    if restored is None:
+        return counters, None, None
+    path, state, _, saved = restored
+    orchestrator_state = saved.pop("orchestrator", None)
+    counters.update(saved)
+    print(f"resuming from {path} at {counters['env_steps']:,} environment steps")
+    return counters, state, orchestrator_state
+
+
+def train_distributed(args, config: MPOConfig) -> int:
+    """run.py --distributed ray: trains until --steps environment steps; 0 on success."""
+    for name in ("num_actors", "envs_per_actor"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
+    counters, state, orchestrator_state = _load(config, args.logdir, args.seed)
+    if counters["env_steps"] >= args.steps:
+        print(f"{args.logdir} already holds {counters['env_steps']:,} environment steps "
+              f"(--steps={args.steps:,}): nothing to train")
+        return 0
+
+    notes = []
+    temp_dir = num_cpus = None
+    if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        notes.append("note: using the Ray session already initialised in this process "
+                     "(--ray-address and --num-cpus do not apply)")
+    elif args.ray_address is None:
+        num_cpus, note = local_num_cpus(args.num_cpus, args.num_actors)
+        notes.append(note)
+        temp_dir, note = ray_temp_dir(args.logdir)
+        notes.append(note)
+    elif args.num_cpus is not None:
+        notes.append(f"note: --num-cpus={args.num_cpus} is ignored with --ray-address "
+                     "(the cluster's CPUs are what its nodes declared)")
+    for note in filter(None, notes):
+        print(note)
+    # ray.init replaces the SIGTERM handler with sys.exit; run.py's (a checkpoint, as on
+    # Ctrl-C) is put back.
+    on_sigterm = signal.getsignal(signal.SIGTERM)
+    started = init_ray(args.ray_address, num_cpus, temp_dir)
+    if threading.current_thread() is threading.main_thread() and on_sigterm is not None:
+        signal.signal(signal.SIGTERM, on_sigterm)
+    import ray
+    import tqdm
+    available = ray.cluster_resources().get("CPU", 0)
+    if available < cpus_needed(args.num_actors):
+        print(f"warning: the Ray cluster has {available:g} CPUs and the actors state "
+              f"{cpus_needed(args.num_actors)}: some will wait until CPUs are free",
+              file=sys.stderr)
+    if started and args.ray_address is None:
+        print(f"Ray: local, {num_cpus} logical CPUs, listening on 127.0.0.1 only; "
+              f"its logs: {temp_dir}")
+
+    from agent_mpo.run import ScalarLog
+    log = ScalarLog(args.logdir)
+    bar = tqdm.tqdm(total=args.steps, initial=counters["env_steps"], unit="step",
+                    dynamic_ncols=True)
+    progress = _Progress(counters)
+    cluster = None
+    errors: list[BaseException] = []
+    try:
+        cluster = _Cluster(config, args, state, orchestrator_state)
+        state = None  # now the learner's
+        _drive(cluster, args, progress, log, bar)
+    except KeyboardInterrupt:
+        print("\ninterrupted: saving a checkpoint")
+    except BaseException as e:  # noqa: BLE001  raised below, once the checkpoint is written
+        errors.append(e)
+    finally:
+        bar.close()
+        try:
+            if cluster is not None:
+                path = _shutdown(cluster, args, progress, errors)
+                if path is not None:
+                    print(f"checkpoint: {path}")
+        finally:
+            log.close()
+            if cluster is not None:
+                cluster.kill_all()
+            if started:
+                ray.shutdown()
+    if errors:
+        raise errors[0]
+    return 0
+
+
+class _Progress:
+    """What the driver counts: finished chunks' steps, episodes, scores."""
+
+    def __init__(self, counters: dict):
+        self.counters = counters
+        self.recent_scores: list[float] = []
+
+    def add(self, result: dict) -> None:
+        self.counters["env_steps"] += result["steps"]
+        self.counters["episodes"] += result["episodes"]
+        self.counters["ct_steps"] += result["ct_steps"]
+        self.recent_scores = (self.recent_scores + list(result["scores"]))[-20:]
+
+
+def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
+    """The driver's loop: hand out chunks, count finished ones, restart dead workers, log
+    and checkpoint, until --steps steps are counted."""
+    import ray
+    from ray.exceptions import RayActorError, RayTaskError
+    counters = progress.counters
+    chunk = CHUNK_STEPS_PER_ENV * args.envs_per_actor
+    start_steps, start_time = counters["env_steps"], time.time()
+    last_log = last_checkpoint = time.time()
+    learner_steps, metrics, moved = 0, {}, []
+    orchestrator, moved_before = ray.get(cluster.orchestrator.poll.remote())
+    moved.extend(moved_before)
+    polls = None   # the learner's status and the orchestrator's scalars, in flight
+    while True:
+        outstanding = sum(sum(w.pending.values()) for w in cluster.workers)
+        if counters["env_steps"] >= args.steps and not outstanding:
+            break
+        for worker in cluster.workers:
+            while len(worker.pending) < QUEUED_CHUNKS:
+                grant = min(chunk, args.steps - counters["env_steps"] - outstanding)
+                if grant <= 0:
+                    break
+                worker.pending[worker.handle.run.remote(grant)] = grant
+                outstanding += grant
+        owners = {ref: w for w in cluster.workers for ref in w.pending}
+        ready = ray.wait(list(owners), num_returns=len(owners), timeout=0.25)[0] if owners else []
+        for ref in ready:
+            worker = owners[ref]
+            if worker not in cluster.workers:   # replaced earlier in this pass
+                continue
+            worker.pending.pop(ref)
+            try:
+                result = ray.get(ref)
+            except RayActorError as error:
+                if isinstance(error, RayTaskError):  # raised by our code (e.g. replay is gone)
+                    raise
+                cluster.restart(worker, error)       # its process died: a new worker takes over
+                continue
+            worker.deaths = 0
+            progress.add(result)
+
+        if polls is None:
+            polls = [cluster.learner.status.remote(), cluster.orchestrator.poll.remote()]
+        elif len(ray.wait(polls, num_returns=2, timeout=0)[0]) == 2:
+            status, (orchestrator, new_moves) = ray.get(polls)  # raises if the learner failed
+            polls = None
+            learner_steps, metrics = status["steps"], status["metrics"]
+            moved.extend(new_moves)
+        steps = counters["env_steps"]
+        scores = progress.recent_scores
+        score = float(np.mean(scores)) if scores else float("nan")
+        bar.update(steps - bar.n)
+        bar.set_postfix(score=f"{score:.1f}",
+                        ct=f"{orchestrator.get('training_ct', float('nan')):.2f}",
+                        learner=learner_steps,
+                        critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
+                        policy=f"{metrics.get('policy_loss', float('nan')):.3f}",
+                        refresh=False)
+        now = time.time()
+        if now - last_log >= args.log_every or moved:
+            last_log = now
+            row = {"env_steps": steps, "learner_steps": learner_steps,
+                   "episodes": counters["episodes"], "score": score,
+                   "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
+                   **metrics, **orchestrator, "worker_restarts": cluster.restarts}
+            if moved:
+                row["adr_moved"], moved = moved, []
+            log.write(row)
+        if now - last_checkpoint >= args.checkpoint_every:
+            last_checkpoint = now
+            _save(cluster, args, counters)
+    bar.update(counters["env_steps"] - bar.n)
+
+
+def _save(cluster: _Cluster, args, counters: dict) -> str:
+    import ray
+    state, orchestrator = ray.get([cluster.learner.get_state.remote(),
+                                   cluster.orchestrator.state_dict.remote()])
+    return checkpoint.save(args.logdir, state, cluster.config,
+                           {**counters, "orchestrator": orchestrator})
+
+
+def _shutdown(cluster: _Cluster, args, progress: _Progress, errors: list):
+    """Stops the workers (their last chunks counted), then the learner; checkpoints."""
+    import ray
+    from ray.exceptions import RayActorError, RayTaskError
+    for worker in cluster.workers:
+        try:
+            worker.handle.stop.remote()
+        except RayActorError:
+            pass
+    pending = {ref: w for w in cluster.workers for ref in w.pending}
+    deadline = time.time() + STOP_TIMEOUT_S
+    while pending and time.time() < deadline:
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+        for ref in ready:
+            pending.pop(ref)
+            try:
+                progress.add(ray.get(ref))
+            except RayTaskError as error:   # our code failed in that chunk: raised later
+                errors.append(error)
+            except RayActorError:           # the worker died: its chunk does not count
+                pass
+    try:
+        ray.get(cluster.learner.stop.remote())
+        return _save(cluster, args, progress.counters)
+    except Exception as error:  # noqa: BLE001  raised by train_distributed afterwards
+        errors.append(error)
+        print(f"no checkpoint could be written: {error}", file=sys.stderr)
+        return None
