@@ -10,8 +10,10 @@ of wall-clock time after warm-up, which ends at the first row with both environm
 learner steps (Ray started, actors up, everything compiled); then it is stopped with
 SIGTERM. All runs share one JAX compilation cache, so only the first compiles. Prints a
 Markdown table of medians over the repeats: environment steps per second and per hour,
-learner updates per second, and the environment-step ratio to the embedded mode, with the
-machine's load average before and after.
+learner updates per second, the environment-step ratio to the embedded mode, the CPU
+cores the run's processes used (their CPU time over the window, Ray's included) and the
+environment steps per CPU-second (which, unlike throughput, does not depend on how much
+of a busy machine a configuration gets), with the load average before and after.
 """
 
 from __future__ import annotations
@@ -38,6 +40,24 @@ def read_rows(logdir: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process and all its descendants (Ray's processes are)."""
+    import psutil
+    try:
+        root = psutil.Process(pid)
+        processes = [root] + root.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return 0.0
+    total = 0.0
+    for process in processes:
+        try:
+            times = process.cpu_times()
+            total += times.user + times.system
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
 def measure(preset: str, workers: int | None, seconds: float, warmup_timeout: float,
             cache: str, seed: int) -> dict:
     """One run: (environment steps/s, learner updates/s) over `seconds` after warm-up.
@@ -62,7 +82,8 @@ def measure(preset: str, workers: int | None, seconds: float, warmup_timeout: fl
             now = time.monotonic()
             for row in rows[seen:]:
                 if row["env_steps"] > 0 and row["learner_steps"] > 0:
-                    samples.append((now, row["env_steps"], row["learner_steps"]))
+                    samples.append((now, row["env_steps"], row["learner_steps"],
+                                    cpu_seconds(proc.pid)))
             seen = len(rows)
             if not samples and now - start > warmup_timeout:
                 raise RuntimeError(f"{command}: not warmed up after {warmup_timeout:.0f} s")
@@ -72,8 +93,9 @@ def measure(preset: str, workers: int | None, seconds: float, warmup_timeout: fl
         if proc.poll() is not None:
             raise RuntimeError(f"{command} exited with {proc.returncode}:\n"
                                f"{proc.stderr.read()[-3000:]}")
-        (t0, env0, learn0), (t1, env1, learn1) = samples[0], samples[-1]
+        (t0, env0, learn0, cpu0), (t1, env1, learn1, cpu1) = samples[0], samples[-1]
         return {"env": (env1 - env0) / (t1 - t0), "learner": (learn1 - learn0) / (t1 - t0),
+                "cores": (cpu1 - cpu0) / (t1 - t0), "per_cpu": (env1 - env0) / (cpu1 - cpu0),
                 "window": t1 - t0}
     finally:
         if proc.poll() is None:
@@ -111,8 +133,9 @@ def main(argv=None) -> int:
                                  cache, seed=repeat)
                 results[config].append(result)
                 print(f"repeat {repeat + 1}/{args.repeats} {name}: {result['env']:.0f} env "
-                      f"steps/s, {result['learner']:.1f} learner updates/s over "
-                      f"{result['window']:.0f} s", file=sys.stderr)
+                      f"steps/s, {result['learner']:.1f} learner updates/s, "
+                      f"{result['cores']:.2f} cores, {result['per_cpu']:.0f} env steps per "
+                      f"CPU-second over {result['window']:.0f} s", file=sys.stderr)
     finally:
         shutil.rmtree(cache, ignore_errors=True)
     load_after = os.getloadavg()
@@ -122,13 +145,15 @@ def main(argv=None) -> int:
     print(f"preset {args.preset}, {args.seconds:.0f} s per run after warm-up, medians of "
           f"{args.repeats} repeat(s); {os.cpu_count()} CPUs; load average (1 min) "
           f"{load_before[0]:.1f} before, {load_after[0]:.1f} after\n")
-    print("| mode | env workers | env steps/s | env steps/hour | learner updates/s | vs embedded |")
-    print("|---|---|---|---|---|---|")
+    print("| mode | env workers | env steps/s | env steps/hour | learner updates/s "
+          "| vs embedded | cores used | env steps per CPU-second |")
+    print("|---|---|---|---|---|---|---|---|")
     for config in configs:
         env_rate = median(config, "env")
         print(f"| {'embedded' if config is None else 'ray'} | {1 if config is None else config} "
               f"| {env_rate:,.0f} | {env_rate * 3600:,.0f} | {median(config, 'learner'):,.1f} "
-              f"| {env_rate / base:.2f}x |")
+              f"| {env_rate / base:.2f}x | {median(config, 'cores'):.2f} "
+              f"| {median(config, 'per_cpu'):,.0f} |")
     return 0
 
 
