@@ -25,6 +25,7 @@ import time
 import pytest
 
 ray = pytest.importorskip("ray")
+psutil = pytest.importorskip("psutil")  # which processes listen where
 
 import jax
 from jax_cache import compilation_cache_dir
@@ -103,7 +104,6 @@ def test_restarted_workers_act_with_other_seeds():
 # ---- run.py in a subprocess: its own Ray, local-only sockets, SIGTERM ------------------------
 
 def _listening(processes):
-    import psutil
     addresses = []
     for p in processes:
         try:
@@ -118,7 +118,6 @@ def _listening(processes):
 def sigterm_run():
     """A MEDAL-ADR run with 2 workers, stopped by SIGTERM once it has trained and
     reported training CT; what it showed while running, and its logdir."""
-    import psutil
     logdir = short_dir("gc_rs_")
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": CACHE, "MUJOCO_GL": "osmesa",
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
