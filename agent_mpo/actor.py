@@ -61,7 +61,8 @@ class Actor:
     def select_action(self, observation) -> np.ndarray:
         self._key, key = jax.random.split(self._key)
         state_before = self._carry
-        lidar, prev_reward = jnp.asarray(observation["lidar"]), jnp.asarray(observation["prev_reward"])
+        lidar = jnp.asarray(observation["lidar"])
+        prev_reward = jnp.asarray(observation["prev_reward"])
         raw, log_prob, action, self._carry = self._step(
             self._params, self._carry, lidar, prev_reward, key, self._deterministic)
         self._belief_inputs = (state_before, lidar, prev_reward)
