@@ -74,3 +74,14 @@ def test_same_world_in_all_three_episodes(results):
 def test_parallel_workers_give_the_same_result(results):
     parallel = metrics.measure_ct(baselines.follower, task="four_goals", seeds=SEEDS, workers=2)
     assert parallel == results["follower"]
+
+
+@pytest.mark.parametrize("name", ["follower", "remember"])
+def test_followers_alone_in_the_world_stand_still(name):
+    from goalcycle_suite import suite
+    from goalcycle_suite.loop import play_episode
+    env = suite.load("goalcycle", "four_goals",
+                     task_kwargs={"random": 5, "coplayer": "none", "episode_length": 60})
+    play_episode(env, baselines.BASELINES[name](env))
+    snapshot = env.task.snapshot(env.physics)
+    assert len(snapshot.players) == 1 and snapshot.players[0].score == 0

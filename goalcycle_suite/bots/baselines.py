@@ -59,7 +59,9 @@ class Follower(CoPlayer):
         self._navigator = Navigator(snapshot.layout, FULL_SPEED,
                                     np.random.default_rng(random_state.randint(2**31 - 1)))
         self._num_goals = len(snapshot.goal_positions)
-        self._expert_last = snapshot.players[self._expert].last_goal
+        # Alone in the world (coplayer="none") there is nobody to follow: it stands still.
+        self._alone = len(snapshot.players) <= self._expert
+        self._expert_last = None if self._alone else snapshot.players[self._expert].last_goal
         self._seen: list[int] = []   # goals the expert entered while visible, in order
         self._trail: list[int] = []  # goals the expert entered that we have yet to enter
 
@@ -77,6 +79,8 @@ class Follower(CoPlayer):
         return route[(route.index(my_last) + 1) % len(route)]
 
     def act(self, snapshot: Snapshot, player: int) -> np.ndarray:
+        if self._alone:
+            return np.zeros(5)
         me = snapshot.players[player]
         expert = snapshot.players[self._expert]
         if expert.visible:
