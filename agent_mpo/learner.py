@@ -11,6 +11,9 @@ One `step()` samples a batch of sequences and runs one jit-compiled update:
   5. the attention loss: L1 between the attention head's prediction and the AVATAR
      reading / attention_scale, masked where no co-player is visible, weight 10;
   6. every `target_update_period` steps the target networks take the online weights.
+`make_loss` arranges the computation for speed (flattened heads, the fused LSTM unroll,
+the chunked N-sample critic, no backward pass through the target networks); the plain
+formulation it must equal, value and gradients, is in tests/test_agent_core.py.
 """
 
 from __future__ import annotations
@@ -63,53 +66,59 @@ def init_state(networks: Networks, key: jax.Array) -> TrainingState:
                          dual_opt=dual_tx.init(duals), steps=jnp.zeros((), jnp.int32), key=key)
 
 
-def make_update(networks: Networks):
-    """The pure update function (state, batch, initial_state) -> (state, metrics)."""
+def make_loss(networks: Networks):
+    """The loss (actor_params, critic_params, duals, target_params, batch, carry, key) ->
+    (total, metrics) whose gradients the update applies.
+
+    Arranged for speed without changing the function (tests/test_agent_core.py compares
+    it, value and gradients, with a plain formulation): every head runs on the flattened
+    T x B states, the LSTM through the fused `lstm_unroll`, and the target critic's N
+    samples through `Networks.sampled_critic`. The target networks' torso and heads take
+    no gradient, so their unroll is a forward pass only.
+    """
     config = networks.config
-    actor_tx, critic_tx, dual_tx = make_optimisers(config)
     n = config.num_samples
 
     def loss_fn(actor_params, critic_params, duals, target_params, batch, carry, key):
         params = {**actor_params, "critic": critic_params}
+        t, b = batch["reward"].shape
+        flat = lambda x: x.reshape((t * b,) + x.shape[2:])
+        unflat = lambda x: x.reshape((t, b) + x.shape[1:])
         beliefs, _ = networks.unroll(params, carry, batch["lidar"], batch["prev_reward"],
                                      batch["is_first"])
         target_beliefs, _ = networks.unroll(target_params, carry, batch["lidar"],
                                             batch["prev_reward"], batch["is_first"])
-        target_beliefs = jax.lax.stop_gradient(target_beliefs)
-        actions = batch["action"]                      # (T, B, D), pre-tanh
+        beliefs = flat(beliefs)                                        # (T*B, H)
+        target_beliefs = jax.lax.stop_gradient(flat(target_beliefs))
+        actions = flat(batch["action"])                                # (T*B, D), pre-tanh
         embedded = embed_action(actions)
 
         # Target policy and critic: N samples per state for v and for the E-step.
         target_mean, target_stddev = networks.policy(target_params, target_beliefs)
-        samples = losses.gaussian_sample(key, target_mean, target_stddev, n)  # (N, T, B, D)
-        # One sample at a time: no gradient flows here, and N x T x B activations would
-        # not fit in memory at the paper's sizes.
-        per_sample = target_beliefs.shape[0] * target_beliefs.shape[1] * config.head_size
-        projected = networks.critic_projection(target_params, target_beliefs)
-        sampled_q = jax.lax.stop_gradient(jax.lax.map(
-            lambda u: networks.critic_from_projection(target_params, projected, embed_action(u)),
-            samples, batch_size=max(1, min(n, 2**24 // per_sample))))       # (N, T, B)
+        samples = losses.gaussian_sample(key, target_mean, target_stddev, n)  # (N, T*B, D)
+        sampled_q = jax.lax.stop_gradient(
+            networks.sampled_critic(target_params, target_beliefs, samples))  # (N, T*B)
         v = sampled_q.mean(axis=0)
         q_taken_target = networks.critic(target_params, target_beliefs, embedded)
         log_rhos = (losses.gaussian_log_prob(target_mean, target_stddev, actions)
-                    - batch["behaviour_log_prob"])
+                    - flat(batch["behaviour_log_prob"]))
         targets = losses.retrace_targets(
-            q_taken_target, v, batch["reward"], config.discount * batch["discount"],
-            log_rhos, config.retrace_lambda)                                # (T-1, B)
+            unflat(q_taken_target), unflat(v), batch["reward"],
+            config.discount * batch["discount"], unflat(log_rhos),
+            config.retrace_lambda)                                     # (T-1, B)
 
-        q_online = networks.critic(params, beliefs, embedded)
+        q_online = unflat(networks.critic(params, beliefs, embedded))
         critic_loss = losses.critic_loss(q_online[:-1], jax.lax.stop_gradient(targets))
 
         online_mean, online_stddev = networks.policy(params, beliefs)
-        flat = lambda x: x.reshape((-1,) + x.shape[2:])
         policy_loss, mpo_stats = losses.mpo_loss(
-            flat(online_mean), flat(online_stddev),
-            jax.lax.stop_gradient(flat(target_mean)), jax.lax.stop_gradient(flat(target_stddev)),
-            samples.reshape((n, -1, samples.shape[-1])), sampled_q.reshape((n, -1)), duals,
-            config.epsilon, config.epsilon_mean, config.epsilon_stddev)
+            online_mean, online_stddev,
+            jax.lax.stop_gradient(target_mean), jax.lax.stop_gradient(target_stddev),
+            samples, sampled_q, duals, config.epsilon, config.epsilon_mean,
+            config.epsilon_stddev)
 
         if config.attention:
-            predicted = networks.attention(params, beliefs, embedded)
+            predicted = unflat(networks.attention(params, beliefs, embedded))
             attention = losses.attention_loss(predicted, batch["avatar"] / config.attention_scale,
                                               batch["avatar_visible"])
         else:
@@ -119,6 +128,15 @@ def make_update(networks: Networks):
                    "attention_loss": attention, "q_mean": q_online.mean(),
                    "target_mean": targets.mean(), **mpo_stats}
         return total, metrics
+
+    return loss_fn
+
+
+def make_update(networks: Networks):
+    """The pure update function (state, batch, initial_state) -> (state, metrics)."""
+    config = networks.config
+    actor_tx, critic_tx, dual_tx = make_optimisers(config)
+    loss_fn = make_loss(networks)
 
     grad_fn = jax.grad(loss_fn, argnums=(0, 1, 2), has_aux=True)
 

@@ -1,15 +1,29 @@
 """Learner and actor throughput, against a bare LSTM of the same size in the same run.
 
-    python benchmarks/learner_speed.py [--presets cpu paper] [--repeats 5]
+    python benchmarks/learner_speed.py [--presets cpu paper] [--repeats 5] [--clock wall]
 
-For each preset:
-  learner: samples (time steps) per second of one full MPO update (two unrolls, N-sample
-           critic, Retrace, policy, attention and dual losses, three optimisers);
-  bare LSTM: forward and backward of an LSTM of the same width over the same (T, B) from
-           inputs of the encoder's width: the floor any recurrent learner pays;
-  ratio: learner throughput / bare LSTM throughput;
-  actor: policy steps per second for one environment (jit-compiled, batch 1).
-Medians over repeats, after compilation. XLA runs single-threaded, as in run.py.
+For each preset (time steps, "samples", per second; T x B samples per update):
+  learner:   one full MPO update as Learner.step runs it (jit-compiled, the training
+             state donated and carried from update to update): online unroll forward
+             and backward, target unroll, N-sample target critic, Retrace, policy,
+             attention and dual losses, three optimisers and the target-network sync;
+  bare LSTM: an LSTM alone, of the learner's size (same T, B and core width, inputs of
+             the encoder's output width, no encoder, no heads, zero initial state),
+             forward over the sequence, backward to its weights (not to the inputs,
+             which are data here) and an optimiser step (global-norm clip and Adam, as
+             the learner's actor optimiser), in two implementations:
+               flax:  nn.OptimizedLSTMCell stepped by lax.scan, autodiff backward;
+               fused: the learner's own networks.lstm_unroll (input projection for all
+                      steps in one matmul, hand-written backward with the weight
+                      gradients as whole-sequence matmuls);
+  ratio:     learner throughput / bare LSTM throughput, for each implementation; the
+             issue's target (>= 0.40) is for the MPO overhead, i.e. against the same
+             LSTM implementation as the learner's (fused);
+  actor:     policy steps per second for one environment (jit-compiled, batch 1).
+The three update timings alternate within each repeat, so that a change of load on
+the machine hits them alike; medians over repeats, after compilation. --clock cpu
+times the process's CPU time instead of the wall clock (steadier on a shared machine;
+XLA runs single-threaded, as in run.py).
 """
 
 from __future__ import annotations
@@ -30,11 +44,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from agent_mpo.actor import make_policy_step
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
-from agent_mpo.networks import Networks
+from agent_mpo.networks import Networks, _lstm_weights, lstm_unroll
 
 
 def fake_batch(config, rng):
@@ -54,40 +69,53 @@ def fake_batch(config, rng):
     return batch, (zeros, zeros)
 
 
-def timed(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+class Stepper:
+    """One jit-compiled step function whose first argument (a state) is donated and
+    replaced by its first output at every call, as in Learner.step."""
+
+    def __init__(self, fn, state, *args):
+        self._fn = jax.jit(fn, donate_argnums=0)
+        self._state, self._args = state, args
+        self()  # compile
+
+    def __call__(self):
+        self._state, out = self._fn(self._state, *self._args)
+        jax.block_until_ready((self._state, out))
 
 
-def learner_seconds(config, repeats):
+def learner_stepper(config):
     networks = Networks(config, action_dim=5)
     state = init_state(networks, jax.random.PRNGKey(0))
-    update = jax.jit(make_update(networks))
     batch, carry = fake_batch(config, np.random.default_rng(0))
-    jax.block_until_ready(update(state, batch, carry))  # compile
-    return timed(lambda: update(state, batch, carry)[1], repeats)
+    return Stepper(make_update(networks), state, jax.device_put(batch), carry)
 
 
-def bare_lstm_seconds(config, repeats):
+def bare_lstm_stepper(config, implementation):
     t, b = config.unroll_length, config.batch_size
     cell = nn.OptimizedLSTMCell(config.core_size)
-    xs = jnp.asarray(np.random.default_rng(0).random((t, b, config.torso_sizes[-1]), np.float32))
+    xs = jnp.asarray(np.random.default_rng(0).random((t, b, config.torso_sizes[-1]),
+                                                     np.float32))
     zeros = jnp.zeros((b, config.core_size))
     params = cell.init(jax.random.PRNGKey(0), (zeros, zeros), xs[0])
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                     optax.adam(config.actor_lr))
 
     def loss(params):
-        def step(carry, x):
-            return cell.apply(params, carry, x)
-        _, ys = jax.lax.scan(step, (zeros, zeros), xs)
+        if implementation == "flax":
+            _, ys = jax.lax.scan(lambda carry, x: cell.apply(params, carry, x),
+                                 (zeros, zeros), xs)
+        else:
+            wx, wh, bias = _lstm_weights(params["params"])
+            ys, _, _ = lstm_unroll(wx, wh, bias, zeros, zeros, xs, jnp.ones((t, b)))
         return jnp.mean(ys ** 2)
 
-    grad = jax.jit(jax.grad(loss))
-    jax.block_until_ready(grad(params))
-    return timed(lambda: grad(params), repeats)
+    def step(state, _):
+        params, opt_state = state
+        value, grads = jax.value_and_grad(loss)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), value
+
+    return Stepper(step, (params, tx.init(params)), None)
 
 
 def actor_steps_per_second(config, steps=2000):
@@ -110,19 +138,34 @@ def actor_steps_per_second(config, steps=2000):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed updates of each kind (a third of them for paper)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall clock, or this process's CPU time")
     args = parser.parse_args()
-    print(f"{'preset':<8}{'T x B':>10}{'learner samples/s':>19}{'bare LSTM samples/s':>21}"
-          f"{'ratio':>7}{'actor steps/s':>15}")
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
+    print(f"{'preset':<8}{'T x B':>10}{'learner':>10}{'bare LSTM flax':>16}"
+          f"{'bare LSTM fused':>17}{'ratio flax':>12}{'ratio fused':>13}{'actor steps/s':>15}"
+          f"   (samples/s, {args.clock} clock, medians)")
     for preset in args.presets:
         config = get_config(preset)
         repeats = args.repeats if preset != "paper" else max(1, args.repeats // 3)
         samples = config.unroll_length * config.batch_size
-        learner = samples / learner_seconds(config, repeats)
-        bare = samples / bare_lstm_seconds(config, repeats)
+        steppers = {"learner": learner_stepper(config),
+                    "flax": bare_lstm_stepper(config, "flax"),
+                    "fused": bare_lstm_stepper(config, "fused")}
+        times = {name: [] for name in steppers}
+        for _ in range(repeats):
+            for name, stepper in steppers.items():
+                start = clock()
+                stepper()
+                times[name].append(clock() - start)
+        rate = {name: samples / statistics.median(t) for name, t in times.items()}
         actor = actor_steps_per_second(config)
-        print(f"{preset:<8}{config.unroll_length:>5} x {config.batch_size:<3}{learner:>19,.0f}"
-              f"{bare:>21,.0f}{learner / bare:>7.2f}{actor:>15,.0f}", flush=True)
+        print(f"{preset:<8}{config.unroll_length:>5} x {config.batch_size:<3}"
+              f"{rate['learner']:>10,.0f}{rate['flax']:>16,.0f}{rate['fused']:>17,.0f}"
+              f"{rate['learner'] / rate['flax']:>12.2f}{rate['learner'] / rate['fused']:>13.2f}"
+              f"{actor:>15,.0f}", flush=True)
 
 
 if __name__ == "__main__":

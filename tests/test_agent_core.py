@@ -9,6 +9,7 @@ state (see `_learner`), and compiled executables go to a per-session persistent 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import dm_env
 import jax
@@ -603,3 +604,177 @@ def test_critic_loss_trains_the_torso_too(smoke, smoke_networks):
     lstm = [g for path, g in jax.tree_util.tree_flatten_with_path(grads["torso"])[0]
             if "lstm" in jax.tree_util.keystr(path)]
     assert lstm and all(np.any(g != 0) for g in lstm)
+
+
+# ------------------------------- 7. the optimised learner computes the plain formulation
+def _random_params(networks, seed, scale=0.3):
+    """Parameters with every weight and bias away from its initial value (zeros, ones)."""
+    shapes = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape).astype(np.float32)
+                                              * scale), shapes)
+
+
+def _plain_unroll(networks, params, carry, lidar, prev_reward, is_first):
+    """The unroll as first written: Torso.core (nn.OptimizedLSTMCell) stepped by lax.scan."""
+    from agent_mpo.networks import Torso
+    variables = {"params": params["torso"]}
+    torso = Torso(networks.config)
+    encoded = torso.apply(variables, lidar, prev_reward, method=Torso.encode)
+
+    def step(carry, inputs):
+        encoded_t, first_t = inputs
+        keep = (1.0 - first_t.astype(jnp.float32))[:, None]
+        carry = jax.tree.map(lambda s: s * keep, carry)
+        return torso.apply(variables, carry, encoded_t, method=Torso.core)
+
+    final, beliefs = jax.lax.scan(step, carry, (encoded, is_first))
+    return beliefs, final
+
+
+def test_fused_lstm_unroll_matches_the_flax_cell_in_values_and_gradients():
+    from agent_mpo.networks import _lstm_weights, lstm_unroll
+    config = SMOKE
+    networks = Networks(config, ACTION_DIM)
+    params = _random_params(networks, seed=11)
+    t, b, size = 9, 3, config.core_size
+    batch, _ = synthetic_batch(config, seed=12, batch_size=b, length=t)
+    batch["is_first"][[2, 6], [1, 2]] = True
+    rng = np.random.default_rng(13)
+    carry = tuple(jnp.asarray(rng.normal(size=(b, size)).astype(np.float32)) for _ in range(2))
+    weights = [jnp.asarray(rng.normal(size=s).astype(np.float32))
+               for s in ((t, b, size), (b, size), (b, size))]
+
+    def objective(unroll, params, carry):
+        beliefs, (c, h) = unroll(networks, params, carry, batch["lidar"], batch["prev_reward"],
+                                 batch["is_first"])
+        return (jnp.sum(beliefs * weights[0]) + jnp.sum(c * weights[1])
+                + jnp.sum(jnp.tanh(h) * weights[2]))
+
+    fused = lambda networks, *args: networks.unroll(*args)
+    plain_out = jax.jit(lambda p, s: _plain_unroll(networks, p, s, batch["lidar"],
+                                                   batch["prev_reward"], batch["is_first"]))(
+        params, carry)
+    fused_out = jax.jit(lambda p, s: networks.unroll(p, s, batch["lidar"], batch["prev_reward"],
+                                                     batch["is_first"]))(params, carry)
+    for a, b_ in zip(jax.tree.leaves(plain_out), jax.tree.leaves(fused_out)):
+        np.testing.assert_allclose(a, b_, atol=1e-5, rtol=1e-5)
+    g_plain = jax.jit(jax.grad(functools.partial(objective, _plain_unroll), argnums=(0, 1)))(
+        params, carry)
+    g_fused = jax.jit(jax.grad(functools.partial(objective, fused), argnums=(0, 1)))(
+        params, carry)
+    for path, a in jax.tree_util.tree_flatten_with_path(g_plain)[0]:
+        b_ = dict(jax.tree_util.tree_flatten_with_path(g_fused)[0])[path]
+        scale = float(np.abs(a).max()) + 1e-6
+        np.testing.assert_allclose(b_, a, atol=1e-5 * scale, rtol=1e-4,
+                                   err_msg=jax.tree_util.keystr(path))
+    # The gradient reaches every LSTM weight, the encoder and the initial state.
+    assert all(np.any(np.asarray(g) != 0) for g in jax.tree.leaves((g_fused[0]["torso"],
+                                                                   g_fused[1])))
+    # The fused function reads OptimizedLSTMCell's own parameters (no copy to keep in sync).
+    wx, wh, bias = _lstm_weights(params["torso"]["memory"]["lstm"])
+    assert wx.shape == (config.torso_sizes[-1], 4 * size) and wh.shape == (size, 4 * size)
+    assert callable(lstm_unroll)
+
+
+def test_sampled_critic_matches_the_critic_on_each_sample():
+    networks = Networks(SMOKE, ACTION_DIM)
+    params = _random_params(networks, seed=21)
+    rng = np.random.default_rng(22)
+    n, t, b = 6, 5, 3
+    belief = jnp.asarray(rng.normal(size=(t, b, SMOKE.core_size)).astype(np.float32))
+    raw = jnp.asarray(rng.normal(size=(n, t, b, ACTION_DIM)).astype(np.float32))
+    plain = jax.jit(networks.critic)(params, jnp.broadcast_to(belief, (n,) + belief.shape),
+                                     embed_action(raw))
+    # Chunks of 1, 2 and 4 states (the last padded) and one chunk of all 15.
+    for rows in (1, 12, 24, 1024):
+        q = jax.jit(functools.partial(networks.sampled_critic, rows_per_chunk=rows))(
+            params, belief, raw)
+        assert q.shape == (n, t, b)
+        np.testing.assert_allclose(q, plain, atol=1e-5, rtol=1e-5)
+
+
+def _plain_loss(networks):
+    """The learner's loss as first written: (T, B)-shaped heads, the flax LSTM cell under
+    lax.scan, and the target critic evaluated on all N samples at once."""
+    config = networks.config
+    n = config.num_samples
+
+    def loss_fn(actor_params, critic_params, duals, target_params, batch, carry, key):
+        params = {**actor_params, "critic": critic_params}
+        beliefs, _ = _plain_unroll(networks, params, carry, batch["lidar"],
+                                   batch["prev_reward"], batch["is_first"])
+        target_beliefs, _ = _plain_unroll(networks, target_params, carry, batch["lidar"],
+                                          batch["prev_reward"], batch["is_first"])
+        target_beliefs = jax.lax.stop_gradient(target_beliefs)
+        actions = batch["action"]
+        embedded = embed_action(actions)
+        target_mean, target_stddev = networks.policy(target_params, target_beliefs)
+        samples = losses.gaussian_sample(key, target_mean, target_stddev, n)
+        sampled_q = jax.lax.stop_gradient(networks.critic(
+            target_params, jnp.broadcast_to(target_beliefs, (n,) + target_beliefs.shape),
+            embed_action(samples)))
+        v = sampled_q.mean(axis=0)
+        q_taken_target = networks.critic(target_params, target_beliefs, embedded)
+        log_rhos = (losses.gaussian_log_prob(target_mean, target_stddev, actions)
+                    - batch["behaviour_log_prob"])
+        targets = losses.retrace_targets(q_taken_target, v, batch["reward"],
+                                         config.discount * batch["discount"], log_rhos,
+                                         config.retrace_lambda)
+        q_online = networks.critic(params, beliefs, embedded)
+        critic_loss = losses.critic_loss(q_online[:-1], jax.lax.stop_gradient(targets))
+        online_mean, online_stddev = networks.policy(params, beliefs)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        policy_loss, stats = losses.mpo_loss(
+            flat(online_mean), flat(online_stddev), flat(target_mean), flat(target_stddev),
+            samples.reshape((n, -1, ACTION_DIM)), sampled_q.reshape((n, -1)), duals,
+            config.epsilon, config.epsilon_mean, config.epsilon_stddev)
+        if config.attention:
+            predicted = networks.attention(params, beliefs, embedded)
+            attention = losses.attention_loss(predicted, batch["avatar"] / config.attention_scale,
+                                              batch["avatar_visible"])
+        else:
+            attention = jnp.zeros(())
+        total = policy_loss + critic_loss + config.attention_weight * attention
+        return total, {"critic_loss": critic_loss, "policy_loss": policy_loss,
+                       "attention_loss": attention, "q_mean": q_online.mean(),
+                       "target_mean": targets.mean(), **stats}
+
+    return loss_fn
+
+
+@pytest.mark.parametrize("ablation", ["MEDAL", "-EDAL"])
+def test_learner_loss_and_gradients_equal_the_plain_formulation(ablation):
+    from agent_mpo.learner import _actor_part, make_loss
+    config = get_config("smoke", ablation)
+    networks = Networks(config, ACTION_DIM)
+    params = _random_params(networks, seed=31)
+    target = jax.tree.map(lambda x: x * 0.9 + 0.01, params)   # a target unlike the online net
+    duals = losses.init_duals(ACTION_DIM, config.temperature_init, config.alpha_init)
+    batch, state = synthetic_batch(config, seed=32)
+    batch["avatar_visible"][::3] = 0.0
+    carry = tuple(jnp.asarray(s) for s in state)
+    args = (_actor_part(params), params["critic"], duals, target,
+            jax.tree.map(jnp.asarray, batch), carry, jax.random.PRNGKey(33))
+    results = []
+    for loss_fn in (_plain_loss(networks), make_loss(networks)):
+        grad_fn = jax.jit(jax.value_and_grad(loss_fn, argnums=(0, 1, 2), has_aux=True))
+        (total, metrics), grads = grad_fn(*args)
+        results.append(jax.device_get((total, metrics, grads)))
+    (total0, metrics0, grads0), (total1, metrics1, grads1) = results
+    np.testing.assert_allclose(total1, total0, rtol=1e-5, atol=1e-6)
+    assert set(metrics0) == set(metrics1)
+    for key in metrics0:
+        np.testing.assert_allclose(metrics1[key], metrics0[key], rtol=1e-4, atol=1e-6,
+                                   err_msg=key)
+    flat0 = jax.tree_util.tree_flatten_with_path(grads0)[0]
+    flat1 = dict(jax.tree_util.tree_flatten_with_path(grads1)[0])
+    assert len(flat0) == len(flat1)
+    for path, g0 in flat0:
+        g1 = flat1[path]
+        scale = float(np.abs(g0).max()) + 1e-8
+        np.testing.assert_allclose(g1, g0, atol=1e-4 * scale, rtol=1e-3,
+                                   err_msg=jax.tree_util.keystr(path))
+    # Not a vacuous comparison: the losses and gradients are non-trivial.
+    assert float(metrics0["critic_loss"]) > 0 and float(metrics0["attention_loss"]) > 0
+    assert np.abs(np.asarray(grads0[0]["torso"]["encoder"]["linear_0"]["kernel"])).max() > 0
