@@ -24,6 +24,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
                                    "intra_op_parallelism_threads=1")
 
 import argparse
+import faulthandler
 import json
 import signal
 import sys
@@ -244,6 +245,15 @@ def learn(training: Training) -> None:
         training.stop.set()
 
 
+def _report_if_stuck(seconds: float) -> None:
+    """A shutdown that takes this long is stuck: print every thread's stack to the
+    process's stderr then (and go on waiting). Not available without a real stderr."""
+    try:
+        faulthandler.dump_traceback_later(seconds, exit=False, file=sys.__stderr__)
+    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation: no fileno
+        pass
+
+
 def _stop_on_sigterm() -> None:
     """`kill` (SIGTERM) stops a run as Ctrl-C does, with a final checkpoint."""
     def handler(signum, frame):
@@ -340,10 +350,12 @@ def main(argv=None) -> int:
         print("\ninterrupted: saving a checkpoint")
     finally:
         training.stop.set()
+        _report_if_stuck(45.0)
         for thread in threads:
             thread.join(timeout=60)
         bar.close()
         path = training.save()
+        faulthandler.cancel_dump_traceback_later()
         print(f"checkpoint: {path}")
         log.close()
     if training.errors:

@@ -9,11 +9,10 @@ preset, with one learner step per environment step, reached a mean return of 7.3
 episodes 150-200 (2000 environment steps; the first 10 episodes: 2.2-2.5). The test
 asks for 6.0 with seed 0 (it got 8.2).
 
-A contextual variant (the best action written into the LIDAR) is not learned in this
-budget with the current design: the critic reads the belief through a stop-gradient, so
-only the MPO policy loss and the attention loss (zero without a co-player) shape the
-encoder, and the critic never learned to tell the contexts apart (measured while writing
-this test; without the stop-gradient the same variant reached ~8.5-9 of 10).
+When this test was written the critic read the belief through a stop-gradient, and a
+contextual variant (the best action written into the LIDAR) was not learned in this
+budget; with the critic's loss training the torso (the current design) that variant
+reached ~8.5-9 of 10.
 """
 
 from __future__ import annotations
