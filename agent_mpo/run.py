@@ -26,6 +26,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
 import argparse
 import faulthandler
 import json
+import queue
 import signal
 import sys
 import threading
@@ -122,7 +123,11 @@ class Training:
         self.lock = threading.Lock()        # counters and scores (the actor, every step)
         self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
         self.recent_scores: list[float] = []
-        self.moved_boundaries: list[dict] = []  # ADR updates not yet logged
+        # What the main thread shows and logs, handed over without it taking a lock: a
+        # KeyboardInterrupt between a lock's acquire and its `with` body can leave the lock
+        # held (CPython bpo-29988), and the actor thread would then wait for it forever.
+        self.orchestrator_scalars = self.orchestrator.scalars()  # replaced, never mutated
+        self.moved_boundaries: queue.SimpleQueue = queue.SimpleQueue()  # ADR updates to log
         self.errors: list[BaseException] = []
 
     def save(self) -> str:
@@ -150,6 +155,7 @@ def act(training: Training, seed: int, total_steps: int) -> None:
         while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
             with training.lock:
                 assignment = training.orchestrator.next_assignment()
+                training.orchestrator_scalars = training.orchestrator.scalars()
             env = suite.load("goalcycle", config.task,
                              task_kwargs={"random": assignment.world_seed, **assignment.task_kwargs})
             completed = 0
@@ -166,8 +172,9 @@ def act(training: Training, seed: int, total_steps: int) -> None:
                     break
                 with training.lock:
                     moved = training.orchestrator.report(assignment, ct)
-                    if moved:
-                        training.moved_boundaries.append(moved)
+                    training.orchestrator_scalars = training.orchestrator.scalars()
+                if moved:
+                    training.moved_boundaries.put(moved)
     except BaseException as e:  # surfaced by the main thread
         training.errors.append(e)
         training.stop.set()
@@ -326,9 +333,10 @@ def main(argv=None) -> int:
             metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
             scores = training.recent_scores
             score = float(np.mean(scores)) if scores else float("nan")
-            with training.lock:
-                orchestrator = training.orchestrator.scalars()
-                moved, training.moved_boundaries = training.moved_boundaries, []
+            orchestrator = training.orchestrator_scalars
+            moved = []
+            while not training.moved_boundaries.empty():
+                moved.append(training.moved_boundaries.get())
             bar.set_postfix(score=f"{score:.1f}", ct=f"{orchestrator.get('training_ct', float('nan')):.2f}",
                             learner=training.learner.steps,
                             critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
