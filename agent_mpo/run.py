@@ -364,7 +364,7 @@ def main(argv=None) -> int:
         bar.close()
         path = training.save()
         faulthandler.cancel_dump_traceback_later()
-        print(f"checkpoint: {path}")
+        print(f"checkpoint: {path}", flush=True)
         log.close()
     if training.errors:
         raise training.errors[0]

@@ -63,10 +63,12 @@ class CTResult:
 def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]) -> tuple[float, float]:
     """One episode; returns (the focal player's score, the first co-player's score)."""
     env = suite.load("goalcycle", task, task_kwargs={**task_kwargs, "random": seed})
-    play_episode(env, make_actor(env))
-    players = env.task.snapshot(env.physics).players
+    try:  # closed even when the actor stops the episode by raising
+        play_episode(env, make_actor(env))
+        players = env.task.snapshot(env.physics).players
+    finally:
+        env.close()
     expert = players[1].score if len(players) > 1 else float("nan")
-    env.close()
     return players[0].score, expert
 
 

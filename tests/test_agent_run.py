@@ -174,7 +174,15 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
         assert process.poll() is None, process.communicate()
         assert not checkpoint.list_checkpoints(str(logdir))  # none before the interrupt
         process.send_signal(signal.SIGINT)
-        out, err = process.communicate(timeout=60)
+        try:
+            out, err = process.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            out, err = process.communicate()
+            # run.py prints every thread's stack when its shutdown is stuck (45 s).
+            lines = [line for line in err.replace("\r", "\n").splitlines() if "step/s" not in line]
+            pytest.fail("no exit within 60 s of Ctrl-C; stdout:\n" + out[-2000:]
+                        + "\nstderr:\n" + "\n".join(lines)[-6000:])
     finally:
         if process.poll() is None:
             process.kill()
