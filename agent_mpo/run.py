@@ -267,6 +267,10 @@ def _stop_on_sigterm() -> None:
         raise KeyboardInterrupt
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, handler)
+        # Ctrl-C must reach the run even when it was started from a process that ignores
+        # or blocks SIGINT (a background job of a script; both are inherited through exec).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 def resolve_config(args) -> MPOConfig:
