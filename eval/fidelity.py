@@ -42,6 +42,7 @@ from goalcycle_suite.tasks import game
 
 from eval.common import PolicySpec, SectionResult, Settings
 from eval.parallel import run_jobs
+from eval.plotting import color, pyplot, save
 
 NAME = "fidelity"
 TITLE = "Fidelity: the two-option test"
@@ -361,25 +362,6 @@ def summarise_condition(r: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ figures
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
-    if matplotlib.get_backend().lower() != "agg":
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def save_figure(fig, path: str) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    pyplot().close(fig)
-    return path
-
-
-def _color(k: int):
-    return pyplot().get_cmap("tab10")(k % 10)
-
 
 _PER_STATE = ("steps", "times", "positions", "yaws", "scores", "visible", "crouched",
               "last_goal", "goal_entered")
@@ -488,7 +470,7 @@ def condition_figure(recordings: Mapping[str, str], out_png: str, label: str) ->
         _draw_timeline(row[1], trajectory, name)
         row[1].set_title("goal entries (x: wrong goal, -1)", fontsize=9)
     fig.tight_layout()
-    return save_figure(fig, out_png)
+    return save(fig, out_png)
 
 
 def preference_figure(numbers: Mapping[str, Any], out_png: str, label: str) -> str:
@@ -503,7 +485,7 @@ def preference_figure(numbers: Mapping[str, Any], out_png: str, label: str) -> s
             values.append(np.nan if entry["preference"] is None else 100 * entry["preference"])
             counts.append(entry["cycles"])
         x = np.arange(len(groups)) + (k - 0.5) * width
-        ax.bar(x, np.nan_to_num(values), width, color=_color(k), edgecolor="black",
+        ax.bar(x, np.nan_to_num(values), width, color=color(k), edgecolor="black",
                linewidth=0.5, label=f"expert shows {name}")
         for xi, v, c in zip(x, values, counts):
             ax.text(xi, (0 if np.isnan(v) else v) + 2, "n/a" if np.isnan(v) else f"{c} cycles",
@@ -515,7 +497,7 @@ def preference_figure(numbers: Mapping[str, Any], out_png: str, label: str) -> s
     ax.set_title(f"{label}: two-option test, {numbers['trials']} trials", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    save_figure(fig, out_png)
+    save(fig, out_png)
     return out_png
 
 

@@ -51,6 +51,7 @@ from goalcycle_suite import probes, suite
 
 from eval.common import PolicySpec, SectionResult, Settings
 from eval.parallel import run_jobs
+from eval.plotting import pyplot, save
 
 NAME = "neural"
 TITLE = "Neural probes: social and goal neurons"
@@ -504,19 +505,9 @@ def dataset(episodes: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------ figures
-def pyplot():
-    import matplotlib
-    if matplotlib.get_backend().lower() != "agg":
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def _save(fig, path: str) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    pyplot().close(fig)
+    save(fig, path)
     return path
 
 

@@ -24,10 +24,11 @@ def color(k: int):
     return pyplot().get_cmap("tab10")(k % 10)
 
 
-def save(fig, path: str) -> None:
+def save(fig, path: str) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
     pyplot().close(fig)
+    return path
 
 
 def heatmap(ax, values: np.ndarray, x_labels: Sequence[str], y_labels: Sequence[str],
