@@ -58,20 +58,23 @@ def load_actor(path: str, deterministic: bool = True, seed: int = 0):
     """An evaluation actor (observe_first, select_action, observe) for a checkpoint or logdir.
 
     deterministic=True acts with the Gaussian's mean; False samples as in training.
+    Limits this process to one BLAS thread (see agent_mpo.actor.limit_blas_threads).
     """
-    from agent_mpo.actor import Actor
+    from agent_mpo.actor import Actor, limit_blas_threads
+    limit_blas_threads()
     networks, params = load_params(path)
     return Actor(networks, params, deterministic=deterministic, seed=seed)
 
 
 def actor_factory(path: str, deterministic: bool = True):
-    """A `make_actor(env)` for goalcycle_suite.metrics.measure_ct: loads and compiles once."""
-    from agent_mpo.actor import Actor, make_policy_step
+    """A `make_actor(env)` for goalcycle_suite.metrics.measure_ct: loads the checkpoint once.
+    Limits this process to one BLAS thread (see agent_mpo.actor.limit_blas_threads)."""
+    from agent_mpo.actor import Actor, limit_blas_threads
+    limit_blas_threads()
     networks, params = load_params(path)
-    step = make_policy_step(networks)
 
     def make_actor(env, seed: int = 0):
-        return Actor(networks, params, deterministic=deterministic, seed=seed, policy_step=step)
+        return Actor(networks, params, deterministic=deterministic, seed=seed)
 
     return make_actor
 

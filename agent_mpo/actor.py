@@ -4,34 +4,116 @@ The actor carries the recurrent state between steps and resets it at every episo
 first observation. It samples u ~ N(mean, stddev) and sends tanh(u) to the environment;
 with `deterministic=True` it sends tanh(mean) (evaluation). `belief` is the torso's
 output at the last step (the LSTM's hidden state), which the neural probes record.
+
+Acting runs the networks' function in NumPy (`acting_weights`, `acting_step`), one
+observation at a time. At batch 1 an XLA call costs more than its arithmetic and waits on
+the runtime's thread pool, which a learner in the same process keeps busy: on the 2-core
+machine the jit-compiled step took 1.0 ms alone and 2.3 ms beside the learner's thread,
+this one 0.31 ms and 0.37 ms. tests/test_agent_core.py checks it against the learner's
+unroll and the policy head, for the LSTM and the MLP core.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from agent_mpo import losses
-from agent_mpo.networks import Networks, Params, embed_action
+from agent_mpo.networks import Networks, Params
 from agent_mpo.replay import SequenceAdder
 
+_LOG_2PI = math.log(2.0 * math.pi)
+_LAYER_NORM_EPSILON = 1e-6  # flax.linen.LayerNorm's default, as in the encoder
 
-def make_policy_step(networks: Networks):
-    """jit-compiled: (params, carry, lidar, prev_reward, key, deterministic) ->
-    (raw action u, its log-probability, env action, new carry)."""
 
-    def step(params, carry, lidar, prev_reward, key, deterministic):
-        carry, belief = networks.torso_step(params, carry, lidar[None], prev_reward[None])
-        mean, stddev = networks.policy(params, belief)
-        noise = jax.random.normal(key, mean.shape)
-        raw = jnp.where(deterministic, mean, mean + stddev * noise)
-        log_prob = losses.gaussian_log_prob(mean, stddev, raw)
-        return raw[0], log_prob[0], embed_action(raw)[0], carry
+def acting_weights(networks: Networks, params: Params) -> dict[str, np.ndarray]:
+    """The torso's and policy head's parameters as float32 host arrays, with the LSTM's
+    gate kernels fused in the order (i, f, g, o) of networks.lstm_unroll."""
+    as_array = lambda x: np.asarray(x, np.float32)
+    encoder = params["torso"]["encoder"]
+    policy = params["policy"]
+    weights = {f"{layer}/{name}": as_array(encoder[layer][name])
+               for layer in ("conv", "linear_0", "linear_1", "linear_2")
+               for name in ("kernel", "bias")}
+    weights["norm/scale"] = as_array(encoder["norm"]["scale"])
+    weights["norm/bias"] = as_array(encoder["norm"]["bias"])
+    memory = params["torso"]["memory"]
+    if networks.config.memory == "lstm":
+        gates = ("i", "f", "g", "o")
+        weights["lstm/wx"] = np.concatenate([as_array(memory["lstm"]["i" + g]["kernel"])
+                                             for g in gates], axis=-1)
+        weights["lstm/wh"] = np.concatenate([as_array(memory["lstm"]["h" + g]["kernel"])
+                                             for g in gates], axis=-1)
+        weights["lstm/b"] = np.concatenate([as_array(memory["lstm"]["h" + g]["bias"])
+                                            for g in gates], axis=-1)
+    else:
+        weights["mlp/kernel"] = as_array(memory["mlp"]["kernel"])
+        weights["mlp/bias"] = as_array(memory["mlp"]["bias"])
+    for layer in ("Dense_0", "Dense_1", "mean", "stddev"):
+        weights[f"policy/{layer}/kernel"] = as_array(policy[layer]["kernel"])
+        weights[f"policy/{layer}/bias"] = as_array(policy[layer]["bias"])
+    return weights
 
-    return jax.jit(step)
+
+def _elu(x):
+    return np.where(x > 0, x, np.expm1(np.minimum(x, 0)))
+
+
+def _sigmoid(x):
+    return 0.5 * (np.tanh(0.5 * x) + 1.0)  # = 1 / (1 + exp(-x)), without overflow
+
+
+def acting_step(weights: dict[str, np.ndarray], min_stddev: float, carry, lidar, prev_reward):
+    """Networks.torso_step then Networks.policy for one observation, in NumPy:
+    (carry (c, h) of shape (core,), lidar (14, 14, 9), prev_reward ()) ->
+    (new carry, belief, mean, stddev)."""
+    w = weights
+    # The 2x2 "valid" convolution as a dense layer over each cell's 2x2 patch (Encoder).
+    patches = np.concatenate([lidar[:-1, :-1], lidar[1:, :-1], lidar[:-1, 1:], lidar[1:, 1:]],
+                             axis=-1)
+    x = patches.reshape(-1, patches.shape[-1]) @ w["conv/kernel"] + w["conv/bias"]
+    x = np.maximum(x, 0.0).reshape(-1)
+    kernel = w["linear_0/kernel"]
+    x = x @ kernel[:-1] + np.float32(prev_reward) * kernel[-1] + w["linear_0/bias"]
+    mean = x.mean()
+    variance = max(float(np.mean(x * x) - mean * mean), 0.0)  # flax's fast variance
+    x = (x - mean) / np.float32(math.sqrt(variance + _LAYER_NORM_EPSILON))
+    x = np.tanh(x * w["norm/scale"] + w["norm/bias"])
+    x = _elu(x @ w["linear_1/kernel"] + w["linear_1/bias"])
+    encoded = x @ w["linear_2/kernel"] + w["linear_2/bias"]
+    if "lstm/wx" in w:
+        c, h = carry
+        z = encoded @ w["lstm/wx"] + h @ w["lstm/wh"] + w["lstm/b"]
+        size = c.shape[-1]
+        i, f = _sigmoid(z[:size]), _sigmoid(z[size:2 * size])
+        g, o = np.tanh(z[2 * size:3 * size]), _sigmoid(z[3 * size:])
+        c = f * c + i * g
+        h = o * np.tanh(c)
+        carry, belief = (c, h), h
+    else:
+        belief = _elu(encoded @ w["mlp/kernel"] + w["mlp/bias"])
+    y = _elu(belief @ w["policy/Dense_0/kernel"] + w["policy/Dense_0/bias"])
+    y = _elu(y @ w["policy/Dense_1/kernel"] + w["policy/Dense_1/bias"])
+    mean = y @ w["policy/mean/kernel"] + w["policy/mean/bias"]
+    raw_stddev = y @ w["policy/stddev/kernel"] + w["policy/stddev/bias"]
+    stddev = np.logaddexp(raw_stddev, 0.0).astype(np.float32) + np.float32(min_stddev)
+    return carry, belief, mean, stddev
+
+
+def limit_blas_threads() -> None:
+    """One BLAS thread in this process, for good. Acting multiplies one observation at a
+    time, where OpenBLAS's extra threads gain nothing and wait for cores that a learner or
+    other workers hold: on the 2-core machine, beside a learner thread, the actor steps
+    at 1,300 env steps/s with one BLAS thread and at 550 with OpenBLAS's default."""
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def gaussian_log_prob(mean, stddev, x) -> float:
+    """losses.gaussian_log_prob for one action, in NumPy."""
+    z = (x - mean) / stddev
+    return float(np.sum(-0.5 * z * z - np.log(stddev) - 0.5 * _LOG_2PI))
 
 
 class Actor:
@@ -39,39 +121,43 @@ class Actor:
 
     def __init__(self, networks: Networks, variables: Callable[[], Params] | Params,
                  adder: SequenceAdder | None = None, seed: int = 0,
-                 deterministic: bool = False, policy_step=None):
+                 deterministic: bool = False):
         self._networks = networks
         self._source = variables if callable(variables) else (lambda: variables)
-        self._params = self._source()
+        self._params = None
+        self.update()
         self._adder = adder
-        self._key = jax.random.PRNGKey(seed)
+        self._rng = np.random.default_rng(seed)
         self._deterministic = deterministic
-        self._step = policy_step or make_policy_step(networks)
-        self._carry = networks.initial_state(1)
+        self._carry = self._initial_state()
         self._is_first = True
         self._pending = None
-        self._belief_inputs = None  # (carry before, lidar, prev_reward) of the last step
-        self._belief_step = None
+        self._belief = None
+
+    def _initial_state(self):
+        zeros = np.zeros(self._networks.config.core_size, np.float32)
+        return (zeros, zeros)
 
     def observe_first(self, timestep) -> None:
-        self._carry = self._networks.initial_state(1)
+        self._carry = self._initial_state()
         self._is_first = True
-        self._belief_inputs = None
+        self._belief = None
 
     def select_action(self, observation) -> np.ndarray:
-        self._key, key = jax.random.split(self._key)
         state_before = self._carry
-        lidar = jnp.asarray(observation["lidar"])
-        prev_reward = jnp.asarray(observation["prev_reward"])
-        raw, log_prob, action, self._carry = self._step(
-            self._params, self._carry, lidar, prev_reward, key, self._deterministic)
-        self._belief_inputs = (state_before, lidar, prev_reward)
+        lidar = np.asarray(observation["lidar"], np.float32)
+        self._carry, self._belief, mean, stddev = acting_step(
+            self._weights, self._networks.config.min_stddev, state_before, lidar,
+            observation["prev_reward"])
+        if self._deterministic:
+            raw = mean
+        else:
+            raw = mean + stddev * self._rng.standard_normal(mean.shape, dtype=np.float32)
         if self._adder is not None:
-            self._pending = (observation, self._is_first,
-                             np.stack([np.asarray(s[0]) for s in state_before]),
-                             np.asarray(raw), float(log_prob))
+            self._pending = (observation, self._is_first, np.stack(state_before), raw,
+                             gaussian_log_prob(mean, stddev, raw))
         self._is_first = False
-        return np.asarray(action, dtype=np.float64)
+        return np.tanh(raw).astype(np.float64)
 
     def observe(self, action, next_timestep) -> None:
         if self._adder is None or self._pending is None:
@@ -84,25 +170,22 @@ class Actor:
                         float(next_timestep.reward), discount)
 
     def update(self, wait: bool = False) -> None:
-        self._params = self._source()
+        """Takes the source's newest parameters (converted only when they changed)."""
+        params = self._source()
+        if params is not self._params:
+            self._params = params
+            self._weights = acting_weights(self._networks, params)
 
     @property
     def core_state(self):
-        return self._carry
+        """The recurrent state (c, h), each of shape (1, core_size) as the networks take it."""
+        return tuple(s[None] for s in self._carry)
 
     @property
     def belief(self) -> np.ndarray | None:
         """The belief (core_size,) that chose the last action; None before an episode's first.
 
-        For the LSTM it is the hidden state h of the carry, which is the cell's output; the
-        MLP core (-EDAL) keeps no state, so its output is recomputed from the last inputs.
+        For the LSTM it is the hidden state h, which is the cell's output; for the MLP core
+        (-EDAL) the core's output.
         """
-        if self._belief_inputs is None:
-            return None
-        if self._networks.config.memory == "lstm":
-            return np.asarray(self._carry[1][0])
-        if self._belief_step is None:
-            networks = self._networks
-            self._belief_step = jax.jit(lambda params, carry, lidar, reward: networks.torso_step(
-                params, carry, lidar[None], reward[None])[1][0])
-        return np.asarray(self._belief_step(self._params, *self._belief_inputs))
+        return None if self._belief is None else self._belief.copy()

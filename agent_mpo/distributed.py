@@ -431,25 +431,24 @@ class EnvWorker:
                  replay, learner, orchestrator):
         import ray
 
-        from agent_mpo.actor import Actor, make_policy_step
+        from agent_mpo.actor import Actor, limit_blas_threads
         from agent_mpo.networks import Networks
         from agent_mpo.replay import SequenceAdder
+        limit_blas_threads()
         self._config = config = MPOConfig.from_json(config_json)
         self._replay, self._learner, self._orchestrator = replay, learner, orchestrator
         self._networks = Networks(config, action_dim=5)
-        self._policy_step = make_policy_step(self._networks)
         self._stop = threading.Event()
         self._seed, self._index, self._incarnation = seed, index, incarnation
         version, (ref,) = ray.get(learner.get_variables.remote(-1))
-        self._version, self._params = version, jax.device_put(ray.get(ref))
+        self._version, self._params = version, ray.get(ref)
         self._variables_request = None
         self._outbox = _Outbox(config.unroll_length)
         self._slots = []
         for slot in range(envs):
             adder = SequenceAdder(self._outbox)
             actor = Actor(self._networks, lambda: self._params, adder=adder,
-                          seed=worker_seed(seed, index, incarnation, slot),
-                          policy_step=self._policy_step)
+                          seed=worker_seed(seed, index, incarnation, slot))
             self._slots.append(_EnvSlot(actor=actor, adder=adder))
         self._next_slot = 0
         self._steps = 0          # this incarnation's steps (for the refresh period)
@@ -473,7 +472,7 @@ class EnvWorker:
         result, self._variables_request = ray.get(self._variables_request), None
         if result is not None:
             version, (ref,) = result
-            self._params, self._version = jax.device_put(ray.get(ref)), version
+            self._params, self._version = ray.get(ref), version
             for slot in self._slots:
                 slot.actor.update()
 
@@ -535,8 +534,7 @@ class EnvWorker:
         seed = worker_seed(self._seed, self._index, self._incarnation, 1000 + assignment.index)
 
         def make_actor(env):
-            return _StoppableActor(Actor(self._networks, params, seed=seed,
-                                         policy_step=self._policy_step), self._stop, out)
+            return _StoppableActor(Actor(self._networks, params, seed=seed), self._stop, out)
         try:
             ct = training_ct(make_actor, self._config, assignment)
         except _Stopped:

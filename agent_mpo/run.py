@@ -40,7 +40,7 @@ import numpy as np
 import tqdm
 
 from agent_mpo import checkpoint
-from agent_mpo.actor import Actor, make_policy_step
+from agent_mpo.actor import Actor, limit_blas_threads
 from agent_mpo.adr import Orchestrator, training_ct
 from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config
 from agent_mpo.learner import Learner, init_state
@@ -144,14 +144,11 @@ def act(training: Training, seed: int, total_steps: int) -> None:
     from goalcycle_suite import suite
     try:
         config = training.config
-        policy_step = make_policy_step(training.networks)
         adder = SequenceAdder(training.replay)
-        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed,
-                      policy_step=policy_step)
+        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed)
         # The training-CT episodes use the current policy as it acts in training (sampling).
         make_ct_actor = lambda env: _CountingActor(
-            Actor(training.networks, training.learner.get_variables(), seed=seed,
-                  policy_step=policy_step), training)
+            Actor(training.networks, training.learner.get_variables(), seed=seed), training)
         while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
             with training.lock:
                 assignment = training.orchestrator.next_assignment()
@@ -317,6 +314,7 @@ def main(argv=None) -> int:
         from agent_mpo.distributed import train_distributed
         return train_distributed(args, config)
 
+    limit_blas_threads()
     training = Training(config, args.logdir, args.seed)
     log = ScalarLog(args.logdir)
     threads = [threading.Thread(target=act, args=(training, args.seed, args.steps),

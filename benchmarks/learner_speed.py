@@ -1,4 +1,4 @@
-"""Learner and actor throughput, against a bare LSTM of the same size in the same run.
+"""Learner and actor throughput, against a bare LSTM and the bare network in the same run.
 
     python benchmarks/learner_speed.py [--presets cpu paper] [--repeats 5] [--clock wall]
 
@@ -16,10 +16,16 @@ For each preset (time steps, "samples", per second; T x B samples per update):
                fused: the learner's own networks.lstm_unroll (input projection for all
                       steps in one matmul, hand-written backward with the weight
                       gradients as whole-sequence matmuls);
-  ratio:     learner throughput / bare LSTM throughput, for each implementation; the
-             issue's target (>= 0.40) is for the MPO overhead, i.e. against the same
-             LSTM implementation as the learner's (fused);
-  actor:     policy steps per second for one environment (jit-compiled, batch 1).
+  bare net:  the agent's own torso alone (the paper's encoder and the LSTM core, the
+             learner's parameters, its fused unroll), forward over the sequence, backward
+             to its weights and the same optimiser step, with a plain regression loss on
+             the beliefs: what training this network costs without any of MPO;
+  ratio:     learner throughput / bare LSTM or bare net throughput. Against the bare
+             LSTM it is everything the learner does beyond an LSTM (the encoder
+             included); against the bare net it is the MPO overhead proper (target
+             unroll, policy, critic and attention heads, N-sample target critic,
+             Retrace, the losses and dual steps);
+  actor:     Actor.select_action calls per second for one environment (batch 1).
 The three update timings alternate within each repeat, so that a change of load on
 the machine hits them alike; medians over repeats, after compilation. --clock cpu
 times the process's CPU time instead of the wall clock (steadier on a shared machine;
@@ -46,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from agent_mpo.actor import make_policy_step
+from agent_mpo.actor import Actor
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
 from agent_mpo.networks import Networks, _lstm_weights, lstm_unroll
@@ -118,20 +124,39 @@ def bare_lstm_stepper(config, implementation):
     return Stepper(step, (params, tx.init(params)), None)
 
 
-def actor_steps_per_second(config, steps=2000):
+def bare_network_stepper(config):
     networks = Networks(config, action_dim=5)
-    params = networks.init(jax.random.PRNGKey(0))
-    step = make_policy_step(networks)
-    carry = networks.initial_state(1)
-    lidar = jnp.zeros((14, 14, 9))
-    reward = jnp.zeros(())
-    key = jax.random.PRNGKey(1)
-    out = step(params, carry, lidar, reward, key, False)
-    jax.block_until_ready(out)
+    params = networks.init(jax.random.PRNGKey(0))["torso"]
+    batch, carry = fake_batch(config, np.random.default_rng(0))
+    batch = jax.device_put(batch)
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                     optax.adam(config.actor_lr))
+
+    def loss(params):
+        beliefs, _ = networks.unroll({"torso": params}, carry, batch["lidar"],
+                                     batch["prev_reward"], batch["is_first"])
+        return jnp.mean(beliefs ** 2)
+
+    def step(state, _):
+        params, opt_state = state
+        value, grads = jax.value_and_grad(loss)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), value
+
+    return Stepper(step, (params, tx.init(params)), None)
+
+
+def actor_steps_per_second(config, steps=2000):
+    """Actor.select_action as the training actor calls it (one compiled call per step)."""
+    networks = Networks(config, action_dim=5)
+    actor = Actor(networks, networks.init(jax.random.PRNGKey(0)), seed=1)
+    observation = {"lidar": np.zeros((14, 14, 9), np.float32),
+                   "prev_reward": np.zeros((), np.float32)}
+    actor.observe_first(None)
+    actor.select_action(observation)  # compile
     start = time.perf_counter()
     for _ in range(steps):
-        raw, logp, action, carry = step(params, carry, lidar, reward, key, False)
-        np.asarray(action)  # the actor hands a numpy action to the environment each step
+        actor.select_action(observation)
     return steps / (time.perf_counter() - start)
 
 
@@ -144,8 +169,8 @@ def main():
                         help="wall clock, or this process's CPU time")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
-    print(f"{'preset':<8}{'T x B':>10}{'learner':>10}{'bare LSTM flax':>16}"
-          f"{'bare LSTM fused':>17}{'ratio flax':>12}{'ratio fused':>13}{'actor steps/s':>15}"
+    print(f"{'preset':<8}{'T x B':>10}{'learner':>10}{'LSTM flax':>11}{'LSTM fused':>12}"
+          f"{'bare net':>10}{'/flax':>7}{'/fused':>8}{'/net':>6}{'actor steps/s':>15}"
           f"   (samples/s, {args.clock} clock, medians)")
     for preset in args.presets:
         config = get_config(preset)
@@ -153,7 +178,8 @@ def main():
         samples = config.unroll_length * config.batch_size
         steppers = {"learner": learner_stepper(config),
                     "flax": bare_lstm_stepper(config, "flax"),
-                    "fused": bare_lstm_stepper(config, "fused")}
+                    "fused": bare_lstm_stepper(config, "fused"),
+                    "net": bare_network_stepper(config)}
         times = {name: [] for name in steppers}
         for _ in range(repeats):
             for name, stepper in steppers.items():
@@ -163,8 +189,9 @@ def main():
         rate = {name: samples / statistics.median(t) for name, t in times.items()}
         actor = actor_steps_per_second(config)
         print(f"{preset:<8}{config.unroll_length:>5} x {config.batch_size:<3}"
-              f"{rate['learner']:>10,.0f}{rate['flax']:>16,.0f}{rate['fused']:>17,.0f}"
-              f"{rate['learner'] / rate['flax']:>12.2f}{rate['learner'] / rate['fused']:>13.2f}"
+              f"{rate['learner']:>10,.0f}{rate['flax']:>11,.0f}{rate['fused']:>12,.0f}"
+              f"{rate['net']:>10,.0f}{rate['learner'] / rate['flax']:>7.2f}"
+              f"{rate['learner'] / rate['fused']:>8.2f}{rate['learner'] / rate['net']:>6.2f}"
               f"{actor:>15,.0f}", flush=True)
 
 

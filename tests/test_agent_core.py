@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from agent_mpo import losses
-from agent_mpo.actor import Actor, make_policy_step
+from agent_mpo.actor import Actor, acting_step, acting_weights
 from agent_mpo.config import ABLATIONS, PRESETS, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks, embed_action
@@ -144,11 +144,6 @@ def smoke():
 
 
 @pytest.fixture(scope="module")
-def policy_step(smoke):
-    return make_policy_step(smoke[0])
-
-
-@pytest.fixture(scope="module")
 def unroll(smoke):
     return jax.jit(smoke[0].unroll)
 
@@ -174,14 +169,14 @@ def env_observations():
 
 # ------------------------------------------- 1. acting and the learner's unroll agree
 def test_unroll_matches_step_by_step_acting_across_an_episode_boundary(
-        smoke, policy_step, unroll, env_observations):
+        smoke, unroll, env_observations):
     networks, params = smoke
     # Acted-on observations: the first 6 of each episode (the 7th is the final one).
     obs = [o for i, o in enumerate(env_observations) if i % 7 != 6]
     assert len(obs) == 18
     replay = SequenceReplay(16, 8, SMOKE.core_size)
     actor = Actor(networks, params, adder=SequenceAdder(replay, period=4), seed=1,
-                  deterministic=True, policy_step=policy_step)
+                  deterministic=True)
     actions, before, after = play(actor, obs, episode_length=6)
     assert len(replay) == 3  # sequences start at steps 0, 4 and 8
 
@@ -219,17 +214,68 @@ def test_unroll_matches_step_by_step_acting_across_an_episode_boundary(
     np.testing.assert_allclose(wrong[2:, 0], hidden[2:], atol=1e-5, rtol=1e-5)
 
 
-def test_actor_resets_its_state_at_each_episode_start(smoke, policy_step):
+def test_actor_resets_its_state_at_each_episode_start(smoke):
     networks, params = smoke
     rng = np.random.default_rng(1)
     obs = [random_observation(rng) for _ in range(8)]
-    actor = Actor(networks, params, seed=0, deterministic=True, policy_step=policy_step)
+    actor = Actor(networks, params, seed=0, deterministic=True)
     a1, before1, _ = play(actor, obs[:4], episode_length=4)
     assert np.abs(before1[2][1]).max() > 0
     # A second episode with the same observations gives the same actions.
     a2, before2, _ = play(actor, obs[:4], episode_length=4)
     np.testing.assert_array_equal(a1, a2)
     assert all(np.array_equal(b, np.zeros_like(b)) for b in before2[0])
+
+
+@pytest.mark.parametrize("preset,ablation", [("smoke", "MEDAL"), ("smoke", "-EDAL"),
+                                             ("cpu", "MEDAL")])
+def test_numpy_acting_step_equals_the_networks_torso_step_and_policy(preset, ablation,
+                                                                     env_observations):
+    """The actor's NumPy step is the networks' function: belief, carry, mean and stddev
+    as Networks.torso_step and Networks.policy give them, over several steps."""
+    networks = Networks(get_config(preset, ablation), ACTION_DIM)
+    params = jax.device_get(networks.init(jax.random.PRNGKey(5)))
+    # Larger weights than at initialisation, so that every nonlinearity is exercised.
+    params = jax.tree.map(lambda x: x * 3.0 if x.ndim == 2 else x + 0.1, params)
+    weights = acting_weights(networks, params)
+    torso_step = jax.jit(networks.torso_step)
+    policy = jax.jit(networks.policy)
+    carry = networks.initial_state(1)
+    np_carry = tuple(np.zeros(networks.config.core_size, np.float32) for _ in range(2))
+    for observation in env_observations[:7]:
+        carry, belief = torso_step(params, carry, observation["lidar"][None],
+                                   observation["prev_reward"][None])
+        mean, stddev = policy(params, belief)
+        np_carry, np_belief, np_mean, np_stddev = acting_step(
+            weights, networks.config.min_stddev, np_carry, observation["lidar"],
+            observation["prev_reward"])
+        np.testing.assert_allclose(np_belief, belief[0], atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_carry[0], carry[0][0], atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_mean, mean[0], atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_stddev, stddev[0], atol=2e-5, rtol=1e-4)
+    assert np.abs(np_belief).max() > 0.05 and np.ptp(np_stddev) > 0
+
+
+def test_sampled_actions_carry_their_log_probability_and_depend_on_the_seed(smoke):
+    networks, params = smoke
+    rng = np.random.default_rng(4)
+    obs = [random_observation(rng) for _ in range(6)]
+    replay = SequenceReplay(16, 6, SMOKE.core_size)
+    actor = Actor(networks, params, adder=SequenceAdder(replay), seed=3)
+    actions, _, _ = play(actor, obs, episode_length=6)
+    raw = replay._data["action"][0]
+    np.testing.assert_allclose(np.tanh(raw), actions, atol=1e-6)
+    beliefs, _ = jax.jit(networks.unroll)(
+        params, networks.initial_state(1), jnp.asarray(np.stack([o["lidar"] for o in obs]))[:, None],
+        jnp.asarray(np.stack([o["prev_reward"] for o in obs]))[:, None],
+        jnp.asarray((np.arange(6) == 0)[:, None]))
+    mean, stddev = networks.policy(params, beliefs[:, 0])
+    np.testing.assert_allclose(replay._data["behaviour_log_prob"][0],
+                               losses.gaussian_log_prob(mean, stddev, raw), atol=1e-4)
+    again, _, _ = play(Actor(networks, params, seed=3), obs, episode_length=6)
+    other, _, _ = play(Actor(networks, params, seed=4), obs, episode_length=6)
+    np.testing.assert_array_equal(actions, again)
+    assert np.abs(actions - other).max() > 1e-3
 
 
 # ------------------------------------------------------ 2. the sequence adder and replay
@@ -272,14 +318,13 @@ def test_adder_cuts_sequences_with_period_and_overlap():
         SequenceAdder(replay2, period=length + 1)
 
 
-def test_actor_writes_sequences_with_its_states_first_flags_and_discounts(smoke, policy_step,
-                                                                       unroll):
+def test_actor_writes_sequences_with_its_states_first_flags_and_discounts(smoke, unroll):
     networks, params = smoke
     rng = np.random.default_rng(2)
     length, period, episode = 8, 3, 5
     replay = SequenceReplay(capacity=64, length=length, core_size=SMOKE.core_size)
     actor = Actor(networks, params, adder=SequenceAdder(replay, period=period), seed=0,
-                  policy_step=policy_step)
+                  )
     obs = [random_observation(rng) for _ in range(23)]
     rewards = np.arange(23, dtype=np.float32) / 10
     actions, before, _ = play(actor, obs, episode_length=episode, rewards=rewards)
@@ -486,7 +531,7 @@ def test_ablation_task_kwargs_build_the_right_environment():
 
 
 # ---------------------------------------- 5. the AVATAR reading is never a network input
-def test_avatar_is_not_an_input_of_the_actor(smoke, policy_step):
+def test_avatar_is_not_an_input_of_the_actor(smoke):
     networks, params = smoke
     rng = np.random.default_rng(5)
     obs = [random_observation(rng) for _ in range(10)]
@@ -496,7 +541,7 @@ def test_avatar_is_not_an_input_of_the_actor(smoke, policy_step):
         runs = []
         for observations in (obs, other):
             actor = Actor(networks, params, seed=7, deterministic=deterministic,
-                          policy_step=policy_step)
+                          )
             runs.append(play(actor, observations, episode_length=6))
         np.testing.assert_array_equal(runs[0][0], runs[1][0])
         for a, b in zip(runs[0][2], runs[1][2]):
@@ -504,8 +549,8 @@ def test_avatar_is_not_an_input_of_the_actor(smoke, policy_step):
             np.testing.assert_array_equal(a[1], b[1])
     # Whereas the LIDAR is an input.
     changed = [{**o, "lidar": o["lidar"][::-1].copy()} for o in obs]
-    actor = Actor(networks, params, seed=7, deterministic=True, policy_step=policy_step)
-    actor_ref = Actor(networks, params, seed=7, deterministic=True, policy_step=policy_step)
+    actor = Actor(networks, params, seed=7, deterministic=True)
+    actor_ref = Actor(networks, params, seed=7, deterministic=True)
     assert not np.array_equal(play(actor, changed, 6)[0], play(actor_ref, obs, 6)[0])
 
 
@@ -527,13 +572,13 @@ def test_avatar_changes_only_the_attention_loss_in_the_learner(smoke_networks):
 
 
 # -------------------------------------------------------------------- 6. learner step
-def test_learner_step_on_replay_and_target_update_period(smoke_networks, policy_step, smoke):
+def test_learner_step_on_replay_and_target_update_period(smoke_networks, smoke):
     networks = smoke_networks
     config = SMOKE
     # Fill a real replay through an actor.
     replay = SequenceReplay(config.replay_capacity, config.unroll_length, config.core_size)
     rng = np.random.default_rng(6)
-    actor = Actor(*smoke, adder=SequenceAdder(replay), seed=0, policy_step=policy_step)
+    actor = Actor(*smoke, adder=SequenceAdder(replay), seed=0)
     obs = [random_observation(rng, visible=float(i % 3 == 0)) for i in range(40)]
     play(actor, obs, episode_length=12, rewards=rng.random(40))
     assert len(replay) == 5
