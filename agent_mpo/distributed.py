@@ -27,8 +27,9 @@ progress bar, writes run.py's log rows, and checkpoints with checkpoint.save in 
 embedded mode's format (so either mode resumes the other's runs).
 
 Parameters and batches cross between processes as numpy arrays. Every actor states its
-CPUs; each process runs XLA single-threaded (XLA_FLAGS) and environment workers run JAX on
-CPU only (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
+CPUs; every process runs XLA without Eigen's matmul threads (XLA_FLAGS; the learner's
+update still runs independent operations in parallel) and one BLAS thread, and environment
+workers, which act in NumPy, run JAX on CPU only (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
 <logdir>/ray (a short folder under /tmp, linked from there, when the path is too long for
 Unix sockets) and every Ray process listens on 127.0.0.1 only: see init_ray().
 """
@@ -55,7 +56,7 @@ from agent_mpo import checkpoint
 from agent_mpo.config import MPOConfig
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false"  # as run.py: no Eigen pool in matmuls
 
 WORKER_CPUS = 1
 LEARNER_CPUS = 1

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import os
 
-# One XLA thread per computation: the actor's and the learner's run side by side.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                   "intra_op_parallelism_threads=1")
+# No Eigen thread pool inside XLA's matmuls (XLA still runs a computation's independent
+# operations in parallel: the cpu-preset update alone keeps about 1.8 of 2 cores busy).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import argparse
 import faulthandler

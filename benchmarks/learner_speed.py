@@ -1,6 +1,6 @@
 """Learner and actor throughput, against a bare LSTM and the bare network in the same run.
 
-    python benchmarks/learner_speed.py [--presets cpu paper] [--repeats 5] [--clock wall]
+    python benchmarks/learner_speed.py [--presets cpu paper] [--repeats 5]
 
 For each preset (time steps, "samples", per second; T x B samples per update):
   learner:   one full MPO update as Learner.step runs it (jit-compiled, the training
@@ -26,18 +26,20 @@ For each preset (time steps, "samples", per second; T x B samples per update):
              unroll, policy, critic and attention heads, N-sample target critic,
              Retrace, the losses and dual steps);
   actor:     Actor.select_action calls per second for one environment (batch 1).
-The three update timings alternate within each repeat, so that a change of load on
-the machine hits them alike; medians over repeats, after compilation. --clock cpu
-times the process's CPU time instead of the wall clock (steadier on a shared machine;
-XLA runs single-threaded, as in run.py).
+The four update timings alternate within each repeat, so that a change of load on
+the machine hits them alike; medians over repeats, after compilation. Each is timed on
+two clocks: the wall clock, and the process's CPU time (all threads). They differ
+because XLA runs a computation's independent operations in parallel on its thread pool:
+the learner's update, with many independent parts, keeps more cores busy than an LSTM's
+sequential recurrence, so the wall-clock ratio flatters the learner, and the CPU-time
+ratio (work per sample) is the fairer one. `cores` is the learner's CPU time / wall time.
 """
 
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                   "intra_op_parallelism_threads=1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # as run.py
 
 import argparse
 import statistics
@@ -165,13 +167,10 @@ def main():
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     parser.add_argument("--repeats", type=int, default=5,
                         help="timed updates of each kind (a third of them for paper)")
-    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                        help="wall clock, or this process's CPU time")
     args = parser.parse_args()
-    clock = time.perf_counter if args.clock == "wall" else time.process_time
-    print(f"{'preset':<8}{'T x B':>10}{'learner':>10}{'LSTM flax':>11}{'LSTM fused':>12}"
-          f"{'bare net':>10}{'/flax':>7}{'/fused':>8}{'/net':>6}{'actor steps/s':>15}"
-          f"   (samples/s, {args.clock} clock, medians)")
+    print(f"{'preset':<8}{'clock':<6}{'T x B':>10}{'learner':>10}{'LSTM flax':>11}"
+          f"{'LSTM fused':>12}{'bare net':>10}{'/flax':>7}{'/fused':>8}{'/net':>6}{'cores':>7}"
+          f"{'actor steps/s':>15}   (samples per second or per CPU-second, medians)")
     for preset in args.presets:
         config = get_config(preset)
         repeats = args.repeats if preset != "paper" else max(1, args.repeats // 3)
@@ -180,19 +179,23 @@ def main():
                     "flax": bare_lstm_stepper(config, "flax"),
                     "fused": bare_lstm_stepper(config, "fused"),
                     "net": bare_network_stepper(config)}
-        times = {name: [] for name in steppers}
+        times = {clock: {name: [] for name in steppers} for clock in ("wall", "cpu")}
         for _ in range(repeats):
             for name, stepper in steppers.items():
-                start = clock()
+                wall, cpu = time.perf_counter(), time.process_time()
                 stepper()
-                times[name].append(clock() - start)
-        rate = {name: samples / statistics.median(t) for name, t in times.items()}
+                times["cpu"][name].append(time.process_time() - cpu)
+                times["wall"][name].append(time.perf_counter() - wall)
         actor = actor_steps_per_second(config)
-        print(f"{preset:<8}{config.unroll_length:>5} x {config.batch_size:<3}"
-              f"{rate['learner']:>10,.0f}{rate['flax']:>11,.0f}{rate['fused']:>12,.0f}"
-              f"{rate['net']:>10,.0f}{rate['learner'] / rate['flax']:>7.2f}"
-              f"{rate['learner'] / rate['fused']:>8.2f}{rate['learner'] / rate['net']:>6.2f}"
-              f"{actor:>15,.0f}", flush=True)
+        cores = statistics.median(times["cpu"]["learner"]) / statistics.median(
+            times["wall"]["learner"])
+        for clock in ("wall", "cpu"):
+            rate = {name: samples / statistics.median(t) for name, t in times[clock].items()}
+            print(f"{preset:<8}{clock:<6}{config.unroll_length:>5} x {config.batch_size:<3}"
+                  f"{rate['learner']:>10,.0f}{rate['flax']:>11,.0f}{rate['fused']:>12,.0f}"
+                  f"{rate['net']:>10,.0f}{rate['learner'] / rate['flax']:>7.2f}"
+                  f"{rate['learner'] / rate['fused']:>8.2f}{rate['learner'] / rate['net']:>6.2f}"
+                  f"{cores:>7.2f}{actor:>15,.0f}", flush=True)
 
 
 if __name__ == "__main__":
