@@ -6,10 +6,10 @@ with `deterministic=True` it sends tanh(mean) (evaluation). `belief` is the tors
 output at the last step (the LSTM's hidden state), which the neural probes record.
 
 Acting runs the networks' function in NumPy (`acting_weights`, `acting_step`), one
-observation at a time. At batch 1 an XLA call costs more than its arithmetic and waits on
-the runtime's thread pool, which a learner in the same process keeps busy: on the 2-core
+observation at a time. At batch 1 an XLA call costs more than its arithmetic, and it
+shares XLA's runtime and thread pool with a learner in the same process: on the 2-core
 machine the jit-compiled step took 1.0 ms alone and 2.3 ms beside the learner's thread,
-this one 0.31 ms and 0.37 ms. tests/test_agent_core.py checks it against the learner's
+this one 0.31 ms and 0.37 ms (with one BLAS thread, see `limit_blas_threads`). tests/test_agent_core.py checks it against the learner's
 unroll and the policy head, for the LSTM and the MLP core.
 """
 
