@@ -16,6 +16,7 @@ unroll and the policy head, for the LSTM and the MLP core.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Callable
 
 import numpy as np
@@ -106,8 +107,11 @@ def limit_blas_threads() -> None:
     time, where OpenBLAS's extra threads gain nothing and wait for cores that a learner or
     other workers hold: on the 2-core machine, beside a learner thread, the actor steps
     at 1,300 env steps/s with one BLAS thread and at 550 with OpenBLAS's default."""
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(limits=1, user_api="blas")
+    import threadpoolctl
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
+    if not any(lib["user_api"] == "blas" for lib in threadpoolctl.threadpool_info()):
+        warnings.warn("limit_blas_threads: threadpoolctl finds no BLAS library in this "
+                      "process; acting may run with several BLAS threads", RuntimeWarning)
 
 
 def gaussian_log_prob(mean, stddev, x) -> float:
@@ -178,8 +182,8 @@ class Actor:
 
     @property
     def core_state(self):
-        """The recurrent state (c, h), each of shape (1, core_size) as the networks take it."""
-        return tuple(s[None] for s in self._carry)
+        """A copy of the recurrent state (c, h), each (1, core_size) as the networks take it."""
+        return tuple(s[None].copy() for s in self._carry)
 
     @property
     def belief(self) -> np.ndarray | None:

@@ -28,8 +28,9 @@ embedded mode's format (so either mode resumes the other's runs).
 
 Parameters and batches cross between processes as numpy arrays. Every actor states its
 CPUs; every process runs XLA without Eigen's matmul threads (XLA_FLAGS; the learner's
-update still runs independent operations in parallel) and one BLAS thread, and environment
-workers, which act in NumPy, run JAX on CPU only (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
+update still runs independent operations in parallel), and environment workers, which act
+in NumPy with one BLAS thread (actor.limit_blas_threads), run JAX on CPU only
+(JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
 <logdir>/ray (a short folder under /tmp, linked from there, when the path is too long for
 Unix sockets) and every Ray process listens on 127.0.0.1 only: see init_ray().
 """
@@ -56,7 +57,7 @@ from agent_mpo import checkpoint
 from agent_mpo.config import MPOConfig
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false"  # as run.py: no Eigen pool in matmuls
+DEFAULT_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"  # as run.py: no Eigen pool in matmuls
 
 WORKER_CPUS = 1
 LEARNER_CPUS = 1
@@ -198,7 +199,7 @@ def local_num_cpus(requested: int | None, num_actors: int) -> tuple[int, str | N
 
 def _actor_env(jax_platforms: str | None) -> dict[str, str]:
     """Environment variables for an actor's process."""
-    env = {"XLA_FLAGS": os.environ.get("XLA_FLAGS", SINGLE_THREAD_XLA),
+    env = {"XLA_FLAGS": os.environ.get("XLA_FLAGS", DEFAULT_XLA_FLAGS),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa"),
            "PYTHONPATH": os.pathsep.join(
                p for p in (REPO_ROOT, os.environ.get("PYTHONPATH", "")) if p)}

@@ -2,8 +2,8 @@
 
 The embedded default runs everything in one process on one machine: an actor thread
 steps the environment and writes sequences into replay while a learner thread trains
-on them, so acting and learning overlap on the two cores (each XLA computation is kept
-to one thread so that they do not oversubscribe the machine). The main thread shows
+on them, so acting and learning overlap on the two cores (the actor acts in NumPy with one
+BLAS thread, about one core; the learner's XLA computations take the rest). The main thread shows
 progress, logs scalars (TensorBoard and JSONL under --logdir), checkpoints every
 --checkpoint-every seconds and on Ctrl-C, and a run whose --logdir holds a checkpoint
 resumes from it. Replay is not checkpointed: a resumed run refills it.
@@ -90,6 +90,8 @@ def parse_args(argv=None):
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     if args.num_cpus is not None and args.num_cpus < 1:
         parser.error(f"--num-cpus={args.num_cpus} must be >= 1")
+    if args.seed < 0:
+        parser.error(f"--seed={args.seed} must be >= 0")
     return args
 
 

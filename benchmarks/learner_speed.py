@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from agent_mpo.actor import Actor
+from agent_mpo.actor import Actor, limit_blas_threads
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
 from agent_mpo.networks import Networks, _lstm_weights, lstm_unroll
@@ -149,13 +149,14 @@ def bare_network_stepper(config):
 
 
 def actor_steps_per_second(config, steps=2000):
-    """Actor.select_action as the training actor calls it (one compiled call per step)."""
+    """Actor.select_action as the training actor calls it (NumPy, one BLAS thread)."""
+    limit_blas_threads()
     networks = Networks(config, action_dim=5)
     actor = Actor(networks, networks.init(jax.random.PRNGKey(0)), seed=1)
     observation = {"lidar": np.zeros((14, 14, 9), np.float32),
                    "prev_reward": np.zeros((), np.float32)}
     actor.observe_first(None)
-    actor.select_action(observation)  # compile
+    actor.select_action(observation)  # warm-up
     start = time.perf_counter()
     for _ in range(steps):
         actor.select_action(observation)

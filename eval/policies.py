@@ -1,7 +1,7 @@
 """From a PolicySpec to `make_actor(env)`, once per process.
 
-An agent checkpoint is loaded and its policy step compiled once per process (the first
-episode pays for it); reference policies come from goalcycle_suite.bots.baselines.
+An agent checkpoint is loaded once per process (its actors act in NumPy, see
+agent_mpo.actor); reference policies come from goalcycle_suite.bots.baselines.
 Agent actors act with the Gaussian's mean (deterministic evaluation).
 """
 

@@ -107,6 +107,10 @@ def test_help_lists_the_options(capsys):
     with pytest.raises(SystemExit) as info:
         run.parse_args(["--ablation", "XYZ"])
     assert info.value.code != 0
+    with pytest.raises(SystemExit) as info:
+        run.parse_args(["--seed", "-1"])
+    assert info.value.code != 0
+    assert "--seed=-1 must be >= 0" in capsys.readouterr().err
 
 
 def test_training_run_writes_logs_events_and_a_checkpoint(trained):
@@ -245,7 +249,7 @@ def test_actor_factory_works_with_measure_ct(trained):
     assert result.expert > 0 and np.isfinite(result.ct)
     for value in (result.full, result.solo, result.half):
         assert value >= 0
-    # Actors from one factory share the compiled step but not their state.
+    # Actors from one factory share the loaded parameters but not their state.
     a, b = make_actor(None), make_actor(None)
     observations, actions = _episode(a, seed=2, length=20)
     _, actions_b = _episode(b, seed=2, length=20, observations=observations)

@@ -210,7 +210,8 @@ def test_actor_belief_is_the_torso_output_of_the_last_step(ablation):
         actor.select_action(obs)
         carry, expected = torso_step(params, carry, obs["lidar"][None],
                                      obs["prev_reward"][None])
-        np.testing.assert_allclose(actor.belief, np.asarray(expected[0]), rtol=1e-5, atol=1e-6)
+        # NumPy acting against the XLA networks: the tolerance of test_agent_core's check.
+        np.testing.assert_allclose(actor.belief, np.asarray(expected[0]), rtol=1e-4, atol=2e-5)
     assert actor.belief.shape == (config.core_size,)
     actor.observe_first(dm_env.restart(observations[0]))
     assert actor.belief is None  # a new episode has no belief yet
