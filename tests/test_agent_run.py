@@ -256,6 +256,35 @@ def test_actor_factory_works_with_measure_ct(trained):
     np.testing.assert_array_equal(actions, actions_b)
 
 
+def test_held_out_ct_measures_the_run_on_its_own_setting_in_both_modes(trained, tmp_path,
+                                                                      capsys):
+    from agent_mpo import held_out_ct
+    from goalcycle_suite.metrics import measure_ct
+    logdir = str(trained[0])
+    out = tmp_path / "ct.json"
+    assert held_out_ct.main([logdir, "--seeds", "2", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["seeds"] == [900_000_000, 900_000_001]
+    assert result["checkpoint"] == os.path.basename(final_checkpoint(logdir)[0])
+    assert result["task"] == "four_goals" and result["task_kwargs"]["coplayer"] == "bot"
+    assert "dropout" not in result["task_kwargs"]  # measure_ct sets it per episode
+    assert result["command"].startswith("python -m agent_mpo.held_out_ct")
+    # The run's own setting: the smoke preset's 16 m world and 100-step episodes.
+    assert result["task_kwargs"]["world_size"] == 16.0
+    assert result["task_kwargs"]["episode_length"] == 100
+    direct = measure_ct(agent_mpo.actor_factory(logdir, deterministic=True), "four_goals",
+                        seeds=[900_000_000, 900_000_001], task_kwargs=result["task_kwargs"])
+    assert result["mean_action"]["ct"] == pytest.approx(direct.ct)
+    assert result["mean_action"]["full"] == pytest.approx(direct.full)
+    for mode in ("sampled_actions", "mean_action"):
+        assert [s["seed"] for s in result[mode]["per_seed"]] == [900_000_000, 900_000_001]
+        assert result[mode]["expert"] > 0 and np.isfinite(result[mode]["ct"])
+    assert "mean_action: CT" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        held_out_ct.main([logdir, "--seeds", "0"])
+    assert "--seeds=0 must be >= 1" in capsys.readouterr().err
+
+
 def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):
     logdir, rows, (_, _, config, counters), _ = trained
     saved = counters["orchestrator"]

@@ -1,0 +1,95 @@
+"""A training run's CT on held-out worlds of its own setting:
+
+    python -m agent_mpo.held_out_ct LOGDIR [--seeds 8] [--first-seed 900000000] [--out FILE]
+
+Loads the newest good checkpoint in LOGDIR (or the checkpoint file given) and runs
+goalcycle_suite.metrics.measure_ct on the run's task and task overrides with the bot as
+expert (measure_ct sets each of its three episodes' dropout), one world per seed, acting
+twice: sampling actions as in training, and with the policy's mean. World seeds start at
+9e8, above every training world (< 8e8, agent_mpo.adr). Writes a JSON file (default
+LOGDIR/ct.json) with both results, their per-seed parts and the command, and prints one
+line per mode. For the paper's full evaluation (probe tasks, recall, fidelity) use
+`python -m eval`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+FIRST_HELD_OUT_SEED = 900_000_000
+
+
+def _newest_readable(directory: str) -> str:
+    from agent_mpo import checkpoint
+    for path in reversed(checkpoint.list_checkpoints(directory)):
+        try:
+            checkpoint.read_metadata(path)
+            return path
+        except checkpoint.CheckpointError:
+            continue
+    raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
+
+
+def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED) -> dict:
+    """{"sampled_actions": ..., "mean_action": ..., "seeds", "checkpoint", "task",
+    "task_kwargs"}: measure_ct's results for the newest good checkpoint at `path`."""
+    from agent_mpo import actor_factory, checkpoint
+    from goalcycle_suite import metrics
+
+    if seeds < 1:
+        raise ValueError(f"seeds={seeds!r} must be >= 1")
+    if first_seed < 0:
+        raise ValueError(f"first_seed={first_seed!r} must be >= 0")
+    checkpoint_file = _newest_readable(path) if os.path.isdir(path) else path
+    config = checkpoint.read_metadata(checkpoint_file)["config"]
+    task_kwargs = {**config.task_kwargs(), "coplayer": "bot"}
+    task_kwargs.pop("dropout", None)  # measure_ct's three episodes set it
+    world_seeds = range(first_seed, first_seed + seeds)
+    out = {"checkpoint": os.path.basename(checkpoint_file), "task": config.task,
+           "task_kwargs": task_kwargs, "seeds": [first_seed, first_seed + seeds - 1]}
+    for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
+        result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
+                                    config.task, seeds=world_seeds, task_kwargs=task_kwargs)
+        out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
+                     "full": result.full, "solo": result.solo, "half": result.half,
+                     "per_seed": [dataclasses.asdict(s) for s in result.per_seed]}
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("path", help="a run's logdir (its newest good checkpoint) or a "
+                                     "checkpoint file")
+    parser.add_argument("--seeds", type=int, default=8, help="held-out worlds (default 8)")
+    parser.add_argument("--first-seed", type=int, default=FIRST_HELD_OUT_SEED,
+                        help="the first world's seed (default 900000000)")
+    parser.add_argument("--out", help="JSON file to write (default PATH/ct.json for a logdir, "
+                                      "else beside the checkpoint)")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds={args.seeds} must be >= 1")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed={args.first_seed} must be >= 0")
+    result = held_out_ct(args.path, args.seeds, args.first_seed)
+    result["command"] = "python -m agent_mpo.held_out_ct " + " ".join(
+        argv if argv is not None else sys.argv[1:])
+    directory = args.path if os.path.isdir(args.path) else os.path.dirname(args.path)
+    out = args.out or os.path.join(directory, "ct.json")
+    tmp = out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=1)
+    os.replace(tmp, out)  # a crash leaves the previous file whole
+    for mode in ("sampled_actions", "mean_action"):
+        r = result[mode]
+        print(f"{mode}: CT {r['ct']:.3f} +- {r['ct_std']:.3f} (E {r['expert']:.1f}, "
+              f"A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, A_half {r['half']:.2f})")
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
