@@ -2,9 +2,9 @@
 
 The embedded default runs everything in one process on one machine: an actor thread
 steps the environment and writes sequences into replay while a learner thread trains
-on them, so acting and learning overlap on the two cores (the actor acts in NumPy with one
-BLAS thread, about one core; the learner's XLA computations take the rest). The main thread shows
-progress, logs scalars (TensorBoard and JSONL under --logdir), checkpoints every
+on them, so acting and learning overlap on the two cores (the actor acts in NumPy with
+one BLAS thread, about one core; the learner's XLA computations take the rest). The main
+thread shows progress, logs scalars (TensorBoard and JSONL under --logdir), checkpoints every
 --checkpoint-every seconds and on Ctrl-C, and a run whose --logdir holds a checkpoint
 resumes from it. Replay is not checkpointed: a resumed run refills it.
 
