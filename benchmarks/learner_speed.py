@@ -98,6 +98,21 @@ def learner_stepper(config):
     return Stepper(make_update(networks), state, jax.device_put(batch), carry)
 
 
+def optimiser_stepper(config, loss, params):
+    """A Stepper for `loss(params)`: its gradient, then a global-norm clip and Adam as the
+    learner's actor optimiser."""
+    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                     optax.adam(config.actor_lr))
+
+    def step(state, _):
+        params, opt_state = state
+        value, grads = jax.value_and_grad(loss)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), value
+
+    return Stepper(step, (params, tx.init(params)), None)
+
+
 def bare_lstm_stepper(config, implementation):
     t, b = config.unroll_length, config.batch_size
     cell = nn.OptimizedLSTMCell(config.core_size)
@@ -105,8 +120,6 @@ def bare_lstm_stepper(config, implementation):
                                                      np.float32))
     zeros = jnp.zeros((b, config.core_size))
     params = cell.init(jax.random.PRNGKey(0), (zeros, zeros), xs[0])
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                     optax.adam(config.actor_lr))
 
     def loss(params):
         if implementation == "flax":
@@ -117,13 +130,7 @@ def bare_lstm_stepper(config, implementation):
             ys, _, _ = lstm_unroll(wx, wh, bias, zeros, zeros, xs, jnp.ones((t, b)))
         return jnp.mean(ys ** 2)
 
-    def step(state, _):
-        params, opt_state = state
-        value, grads = jax.value_and_grad(loss)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), value
-
-    return Stepper(step, (params, tx.init(params)), None)
+    return optimiser_stepper(config, loss, params)
 
 
 def bare_network_stepper(config):
@@ -131,21 +138,13 @@ def bare_network_stepper(config):
     params = networks.init(jax.random.PRNGKey(0))["torso"]
     batch, carry = fake_batch(config, np.random.default_rng(0))
     batch = jax.device_put(batch)
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                     optax.adam(config.actor_lr))
 
     def loss(params):
         beliefs, _ = networks.unroll({"torso": params}, carry, batch["lidar"],
                                      batch["prev_reward"], batch["is_first"])
         return jnp.mean(beliefs ** 2)
 
-    def step(state, _):
-        params, opt_state = state
-        value, grads = jax.value_and_grad(loss)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), value
-
-    return Stepper(step, (params, tx.init(params)), None)
+    return optimiser_stepper(config, loss, params)
 
 
 def actor_steps_per_second(config, steps=2000):

@@ -161,6 +161,18 @@ def play(policy: PolicySpec, spec: EpisodeSpec) -> EpisodeResult:
                          crossings=crossings, num_goals=num_goals, recording=path)
 
 
+def check_seed(seed: int) -> int:
+    """`seed` itself, checked to be a valid evaluation world seed (>= 0, below the probes'
+    reserved range); for sections that build their own worlds from seed_base + offset."""
+    if seed < 0:
+        raise ValueError(f"seed {seed}: evaluation seeds must be >= 0 (check seed_base)")
+    try:
+        return probes.check_training_seed(seed)
+    except ValueError:
+        raise ValueError(f"seed {seed} lies in the probes' reserved range; seed_base must "
+                         f"leave room below {probes.PROBE_SEED_MIN}") from None
+
+
 def eval_seed(seed_base: int, offset: int) -> int:
     """A held-out evaluation seed: `seed_base + offset`, checked to lie below the probes'
     reserved range (goalcycle_suite.probes.PROBE_SEED_MIN)."""

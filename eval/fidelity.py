@@ -37,10 +37,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite import probes, suite
+from goalcycle_suite import suite
 from goalcycle_suite.tasks import game
 
 from eval.common import PolicySpec, SectionResult, Settings
+from eval.episodes import check_seed
 from eval.parallel import run_jobs
 from eval.plotting import color, pyplot, save
 
@@ -183,16 +184,6 @@ def demonstrated_share(agent_moves: Sequence[tuple[int, int]],
 
 
 # ------------------------------------------------------------------ episodes
-def check_seed(seed: int) -> int:
-    if seed < 0:
-        raise ValueError(f"seed {seed}: evaluation seeds must be >= 0 (check seed_base)")
-    try:
-        return probes.check_training_seed(seed)
-    except ValueError:
-        raise ValueError(f"seed {seed} lies in the probes' reserved range; seed_base must "
-                         f"leave room below {probes.PROBE_SEED_MIN}") from None
-
-
 def episode_length(settings: Settings) -> int:
     """Two trials (the paper's 1800 steps; shorter where the settings shrink the trial)."""
     return 2 * int(getattr(settings, "trial_steps", 900))

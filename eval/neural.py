@@ -47,9 +47,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite import probes, suite
+from goalcycle_suite import suite
 
 from eval.common import PolicySpec, SectionResult, Settings
+from eval.episodes import check_seed
 from eval.parallel import run_jobs
 from eval.plotting import pyplot, save
 
@@ -403,16 +404,6 @@ def goal_neuron_search(features: np.ndarray, inside: np.ndarray, episodes: np.nd
 
 
 # ------------------------------------------------------------------ recording beliefs
-def check_seed(seed: int) -> int:
-    if seed < 0:
-        raise ValueError(f"seed {seed}: evaluation seeds must be >= 0 (check seed_base)")
-    try:
-        return probes.check_training_seed(seed)
-    except ValueError:
-        raise ValueError(f"seed {seed} lies in the probes' reserved range; seed_base must "
-                         f"leave room below {probes.PROBE_SEED_MIN}") from None
-
-
 def dropout_step_for(seed: int, length: int) -> int:
     """The episode's last visible step, uniform in [1, length - 1], fixed by its seed."""
     if length < 2:
