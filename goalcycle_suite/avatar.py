@@ -5,6 +5,20 @@ so qpos is (x, y, z, yaw) in the world frame. Ground movement goes through veloc
 actuators: force = kv (v_target - v), its norm capped, which gives the paper's inertia
 (with no input the speed decays as exp(-t / SPEED_TIME_CONSTANT)). Turning sets the yaw
 rate directly; looking only tilts the first-person camera (the LIDAR covers the whole sphere).
+
+What other players' LIDARs see is the avatar's silhouette, not its collision sphere: a
+vertical cylinder (radius dims.SILHOUETTE_RADIUS, half-height dims.SILHOUETTE_HALF_HEIGHT)
+centred on the body, in geom group GROUP_SILHOUETTE. The paper does not give the avatar's
+size; a 1 m sphere would be hit by the 14x14 ray grid only within about 2 m (it slips
+between the +-6.9 degree rows and the 25.7 degree columns), so players trailing each
+other at 3-6 m would hardly ever see each other (benchmarks/coplayer_visibility.py).
+The silhouette is massless and collides with nothing (contype 0, and a conaffinity bit
+that no geom has in its contype: see SILHOUETTE_BITS), so physics, scoring and goal
+entry are those of the sphere. Renders hide its group (they draw groups 0-2), so people
+see the sphere. A player's own rays skip it with the rest of its body (mj_multiRay's
+bodyexclude). It shrinks with the sphere when the avatar crouches, and a hidden
+(dropped-out) avatar's silhouette is hidden with it. Its colour is translucent, not
+transparent: mj_multiRay skips geoms whose alpha is 0.
 """
 
 from __future__ import annotations
@@ -17,7 +31,8 @@ from dm_control import composer, mjcf
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import (
-    AVATAR_BITS, GROUP_HIDDEN, GROUP_SENSED, GROUP_UNSENSED, WORLD_BITS)
+    AVATAR_BITS, GROUP_HIDDEN, GROUP_SENSED, GROUP_SILHOUETTE, GROUP_UNSENSED,
+    SILHOUETTE_BITS, WORLD_BITS)
 
 FOCAL_RGBA = (0.15, 0.35, 0.95, 1.0)    # the paper's blue agent
 COPLAYER_RGBA = (0.90, 0.15, 0.15, 1.0)  # and its red expert
@@ -26,7 +41,7 @@ COPLAYER_RGBA = (0.90, 0.15, 0.15, 1.0)  # and its red expert
 class Avatar(composer.Entity):
     """One player's body. Per-episode state (crouch, pitch) lives in `AvatarState`."""
 
-    def _build(self, name: str, rgba=FOCAL_RGBA):
+    def _build(self, name: str, rgba=FOCAL_RGBA, silhouette: bool = True):
         self._mjcf_root = mjcf.RootElement(model=name)
         body = self._mjcf_root.worldbody.add("body", name="body")
         self.joints = [
@@ -48,6 +63,16 @@ class Avatar(composer.Entity):
         self.nose = body.add("geom", name="nose", type="sphere", size=(0.12,),
                              pos=(dims.AVATAR_RADIUS * 0.9, 0, 0.15), rgba=(1, 1, 1, 1),
                              mass=0.0, contype=0, conaffinity=0, group=GROUP_UNSENSED)
+        # What other players' LIDARs see (see the module's docstring); never drawn (its
+        # group is off in renders, and it is translucent where a viewer turns it on).
+        # silhouette=False builds the bare sphere (tests compare the two).
+        self.silhouette = None
+        if silhouette:
+            self.silhouette = body.add(
+                "geom", name="silhouette", type="cylinder",
+                size=(dims.SILHOUETTE_RADIUS, dims.SILHOUETTE_HALF_HEIGHT),
+                rgba=(*rgba[:3], 0.15), mass=0.0, contype=0, conaffinity=SILHOUETTE_BITS,
+                group=GROUP_SILHOUETTE)
         # Cameras look along their local -z: these look along the body's +x.
         self.first_person = body.add("camera", name="first_person", pos=(0.0, 0, 0.2),
                                      xyaxes=(0, -1, 0, 0, 0, 1), fovy=75)
@@ -78,6 +103,9 @@ class AvatarHandles:
         self.body_id = bind(avatar.body).element_id
         self.geom_id = bind(avatar.geom).element_id
         self.nose_id = bind(avatar.nose).element_id
+        # -1 for an avatar built without a silhouette.
+        self.silhouette_id = (-1 if avatar.silhouette is None
+                              else bind(avatar.silhouette).element_id)
         self.qpos = np.array([bind(j).qposadr for j in avatar.joints], dtype=np.int64).ravel()
         self.qvel = np.array([bind(j).dofadr for j in avatar.joints], dtype=np.int64).ravel()
         self.ctrl = np.array([bind(a).element_id for a in avatar.drives], dtype=np.int64)
@@ -94,11 +122,19 @@ class AvatarState:
 
 
 def set_radius(model, handles: AvatarHandles, radius: float) -> None:
-    """Resizes the collision sphere, with the bounds MuJoCo culls contacts and rays by."""
+    """Resizes the collision sphere, with the bounds MuJoCo culls contacts and rays by,
+    and the silhouette in proportion (a crouched avatar is half as big to the sensors)."""
     g = handles.geom_id
     model.geom_size[g, 0] = radius
     model.geom_rbound[g] = radius
     model.geom_aabb[g] = (0, 0, 0, radius, radius, radius)
+    s = handles.silhouette_id
+    if s >= 0:
+        scale = radius / dims.AVATAR_RADIUS
+        r, h = dims.SILHOUETTE_RADIUS * scale, dims.SILHOUETTE_HALF_HEIGHT * scale
+        model.geom_size[s, :2] = (r, h)
+        model.geom_rbound[s] = np.hypot(r, h)
+        model.geom_aabb[s] = (0, 0, 0, r, r, h)
 
 
 def set_visible(model, handles: AvatarHandles, visible: bool, collides: bool = True) -> None:
@@ -109,6 +145,8 @@ def set_visible(model, handles: AvatarHandles, visible: bool, collides: bool = T
     g = handles.geom_id
     model.geom_group[g] = GROUP_SENSED if visible else GROUP_HIDDEN
     model.geom_group[handles.nose_id] = GROUP_UNSENSED if visible else GROUP_HIDDEN
+    if handles.silhouette_id >= 0:  # never collides, visible or not
+        model.geom_group[handles.silhouette_id] = GROUP_SILHOUETTE if visible else GROUP_HIDDEN
     model.geom_contype[g] = AVATAR_BITS if visible and collides else 0
     model.geom_conaffinity[g] = ((WORLD_BITS | AVATAR_BITS) if visible else WORLD_BITS) if collides else 0
 

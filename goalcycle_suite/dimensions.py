@@ -52,6 +52,19 @@ LIDAR_ROWS = 14            # altitude, -90 .. +90 degrees
 LIDAR_COLS = 14            # azimuth, counter-clockwise from forward over 360 degrees
 LIDAR_CHANNELS = 9
 VIEW_DISTANCE = 128.0
+# What other players' LIDARs see of an avatar: a vertical cylinder centred on its body
+# (goalcycle_suite.avatar), sized by the ray grid, not by the 1 m collision sphere. Rows
+# lie at +-6.9 degrees about the horizontal and columns 25.7 degrees apart, so a sphere
+# of radius 0.5 m drops out of the +6.9 degree row beyond 4.1 m (where the -6.9 degree
+# row meets flat ground) and falls between columns most of the time beyond 2 m. The
+# cylinder's top, 1 m above the centre, stays in the +6.9 degree row out to
+# 1 / tan(6.9 deg) = 8.2 m; its 0.7 m radius covers a column at every bearing up to
+# 0.7 / sin(12.9 deg) = 3.1 m, half of them at 6.2 m (2 asin(0.7 / d) / 25.7 deg). A
+# crouched avatar's silhouette shrinks with its sphere (to 0.35 m by 0.5 m). Touching
+# spheres on flat ground keep their centres at least 0.71 m apart horizontally (0.5 m
+# when both crouch), so no player's centre is inside another's silhouette there.
+SILHOUETTE_RADIUS = 0.7
+SILHOUETTE_HALF_HEIGHT = 1.0
 
 # Terrain heightfield resolution (metres between samples).
 TERRAIN_CELL = 0.5

@@ -5,10 +5,20 @@ and azimuth (counter-clockwise from forward over 360 degrees, axis 1). Per ray, 
 channels: a one-hot of the first thing hit (vertical obstacle, horizontal obstacle,
 goal, avatar, terrain), the distance / 128 m (1 when nothing is hit), the goal's RGB.
 
+Avatars are seen as their silhouettes (goalcycle_suite.avatar: a cylinder in group
+GROUP_SILHOUETTE, bigger than the collision sphere so that the ray grid finds a player
+several metres away); every geom of an avatar's body reports the avatar class. Goals are
+opaque to everything but avatars: a ray that meets a goal first reports the goal, unless
+the first thing it would meet without the goals is an avatar, which it then reports (a
+player shows through the translucent spheres, from inside one or from outside). Without
+that, goals (w/8 + 2 m across) would hide a player trailing another, who keeps entering
+the goals it has just left, most of the time (benchmarks/coplayer_visibility.py).
+
 Cost: one `mj_multiRay` against obstacles, goals and avatars (and a flat terrain's
-plane). A heightfield is left out of that call, because MuJoCo tests every cell for a
-ray that starts inside its bounding box (milliseconds per batch); a compiled grid walk
-over the same triangles replaces it and agrees with `mujoco.mj_ray` (tests/test_lidar.py).
+plane), and a second one, with the goals left out, for the rays that met a goal. A
+heightfield is left out of those calls, because MuJoCo tests every cell for a ray that
+starts inside its bounding box (milliseconds per batch); a compiled grid walk over the
+same triangles replaces it and agrees with `mujoco.mj_ray` (tests/test_lidar.py).
 """
 
 from __future__ import annotations
@@ -18,7 +28,9 @@ import numba
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
-from goalcycle_suite.arenas.goalcycle_arena import GROUP_SENSED, GROUP_TERRAIN
+from goalcycle_suite.arenas.goalcycle_arena import (
+    CLASS_AVATAR, CLASS_GOAL, CLASS_NONE, GROUP_HIDDEN, GROUP_SENSED, GROUP_SILHOUETTE,
+    GROUP_TERRAIN)
 
 NUM_RAYS = dims.LIDAR_ROWS * dims.LIDAR_COLS
 ALTITUDES = np.radians(np.linspace(-90.0, 90.0, dims.LIDAR_ROWS))
@@ -177,13 +189,58 @@ def _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out):
             out[i, 8] = geom_rgb[g, 2]
 
 
+@numba.njit(cache=True)
+def _goal_rays(geomid, dist, terrain_dist, geom_class, rays):
+    """Writes into `rays` the indices of the rays whose first hit is a goal; returns how many."""
+    n = 0
+    for i in range(geomid.shape[0]):
+        g = geomid[i]
+        if g >= 0 and geom_class[g] == CLASS_GOAL:
+            td = terrain_dist[i]
+            if td < 0.0 or td >= dist[i]:
+                rays[n] = i
+                n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _avatars_through_goals(rays, n, geomid_b, dist_b, terrain_dist, geom_class, geomid, dist):
+    """Where a goal ray, cast again without the goals, meets an avatar before the
+    terrain, the avatar replaces the goal."""
+    for k in range(n):
+        g = geomid_b[k]
+        if g >= 0 and geom_class[g] == CLASS_AVATAR:
+            i = rays[k]
+            td = terrain_dist[i]
+            if td < 0.0 or dist_b[k] < td:
+                geomid[i] = g
+                dist[i] = dist_b[k]
+
+
+def avatar_parts(model, geom_class: np.ndarray) -> np.ndarray:
+    """A copy of `geom_class` (int8) in which the unclassed geoms of every body that holds
+    an avatar-class geom are avatar-class too (the world body's geoms are never avatars)."""
+    classes = np.array(geom_class, dtype=np.int8)
+    bodies = np.unique(model.geom_bodyid[classes == CLASS_AVATAR])
+    bodies = bodies[bodies != 0]
+    classes[(classes == CLASS_NONE) & np.isin(model.geom_bodyid, bodies)] = CLASS_AVATAR
+    return classes
+
+
 class Lidar:
     """Casts the LIDAR for one avatar. Geom tables are built once per environment."""
 
     def __init__(self, model, geom_class: np.ndarray, terrain_geom_id: int, hfield_id: int | None):
+        """`geom_class`: each geom's class (CLASS_NONE for none). A geom without one on the
+        body of an avatar-class geom (the avatar's silhouette) is given the avatar class."""
         self._local_dirs = local_ray_directions()
         self._world_dirs = np.empty_like(self._local_dirs)
-        self._geom_class = np.asarray(geom_class, dtype=np.int8)
+        self._geom_class = avatar_parts(model, geom_class)
+        self._goal_ids = np.flatnonzero(self._geom_class == CLASS_GOAL)
+        self._rays = np.empty(NUM_RAYS, dtype=np.int64)  # the second cast's rays
+        self._rays_dirs = np.empty((NUM_RAYS, 3))
+        self._rays_geomid = np.empty(NUM_RAYS, dtype=np.int32)
+        self._rays_dist = np.empty(NUM_RAYS)
         self.geom_rgb = np.zeros((model.ngeom, 3))
         self._geomid = np.empty(NUM_RAYS, dtype=np.int32)
         self._dist = np.empty(NUM_RAYS)
@@ -192,6 +249,7 @@ class Lidar:
         self._terrain_geom_id = terrain_geom_id
         self._groups = np.zeros(6, dtype=np.uint8)
         self._groups[GROUP_SENSED] = 1
+        self._groups[GROUP_SILHOUETTE] = 1
         self._groups[GROUP_TERRAIN] = 1 if hfield_id is None else 0
         self._heights = None
 
@@ -230,6 +288,25 @@ class Lidar:
             terrain_distances(origin, world, self._heights, self._x0, self._y0, self._cell,
                               self._cell_max, self._hmin, self._hmax, dims.VIEW_DISTANCE,
                               self._terrain_dist)
+        self._see_avatars_through_goals(model, data, origin, exclude_body)
         _assemble(self._geomid, self._dist, self._terrain_dist, self._geom_class, self.geom_rgb,
                   dims.VIEW_DISTANCE, out)
 
+    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> None:
+        n = _goal_rays(self._geomid, self._dist, self._terrain_dist, self._geom_class, self._rays)
+        if n == 0:
+            return
+        rays = self._rays[:n]
+        dirs = self._rays_dirs[:n]
+        np.take(self._world_dirs, rays, axis=0, out=dirs)
+        geomid, dist = self._rays_geomid[:n], self._rays_dist[:n]
+        groups = model.geom_group
+        saved = groups[self._goal_ids].copy()
+        groups[self._goal_ids] = GROUP_HIDDEN  # for this cast only
+        try:
+            mujoco.mj_multiRay(model, data, origin, dirs.ravel(), self._groups, 1, exclude_body,
+                               geomid, dist, None, n, dims.VIEW_DISTANCE)
+        finally:
+            groups[self._goal_ids] = saved
+        _avatars_through_goals(rays, n, geomid, dist, self._terrain_dist, self._geom_class,
+                               self._geomid, self._dist)

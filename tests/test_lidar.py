@@ -64,6 +64,28 @@ def ray_sphere(origin, direction, centre, radius) -> float:
     return b - np.sqrt(disc) if disc >= 0 else np.nan
 
 
+def ray_silhouette(origin, direction, centre) -> float:
+    """Distance along a unit ray to the side or top/bottom of an avatar's silhouette, the
+    vertical cylinder centred on `centre` that the LIDAR sees (nan when it misses)."""
+    radius, half = dims.SILHOUETTE_RADIUS, dims.SILHOUETTE_HALF_HEIGHT
+    oc = np.asarray(origin, dtype=float) - centre
+    hits = []
+    a = direction[:2] @ direction[:2]
+    if a > 0:  # the side
+        b = oc[:2] @ direction[:2]
+        disc = b * b - a * (oc[:2] @ oc[:2] - radius * radius)
+        if disc >= 0:
+            t = (-b - np.sqrt(disc)) / a
+            if t >= 0 and abs(oc[2] + t * direction[2]) <= half:
+                hits.append(t)
+    if direction[2] != 0:  # the caps
+        for z in (half, -half):
+            t = (z - oc[2]) / direction[2]
+            if t >= 0 and np.hypot(*(oc[:2] + t * direction[:2])) <= radius:
+                hits.append(t)
+    return min(hits) if hits else np.nan
+
+
 def heading(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw), np.sin(yaw), 0.0])
 
@@ -256,7 +278,10 @@ def test_a_visible_coplayer_is_seen_and_located():
     for row in (6, 7):
         ray = obs["lidar"][row, 0]
         assert ray[AVATAR] == 1 and ray[:5].sum() == 1 and np.all(ray[6:] == 0)
-        expected = ray_sphere(origin, world_direction(row, 0, yaw0), other, R)
+        # The LIDAR sees a co-player's silhouette (a 0.7 m radius cylinder, see
+        # goalcycle_suite.avatar), not its 0.5 m collision sphere: the distance is to the
+        # cylinder's side (2.32 m here), no longer to the sphere (2.63 m).
+        expected = ray_silhouette(origin, world_direction(row, 0, yaw0), other)
         assert ray[5] * np.float64(VIEW) == pytest.approx(expected, rel=1e-6)
     assert obs["avatar"].dtype == np.float32 and obs["avatar"].shape == (3,)
     np.testing.assert_allclose(obs["avatar"], [3.0, 0.0, 0.0], atol=1e-6)

@@ -17,15 +17,24 @@ from goalcycle_suite.arenas.layout import WorldLayout, obstacle_capacity
 from goalcycle_suite.params import TaskParams
 
 # Geom groups. Renders show groups 0-2 by default; the LIDAR casts against 0 (flat
-# terrain only) and 1. The barrier is in 2: drawn for people, invisible to sensors.
+# terrain only), 1 and 4. The barrier is in 2: drawn for people, invisible to sensors.
+# Group 4 holds the avatars' silhouettes (goalcycle_suite.avatar): seen by the LIDAR,
+# never drawn, never collided with.
 GROUP_TERRAIN = 0
 GROUP_SENSED = 1
 GROUP_UNSENSED = 2
 GROUP_HIDDEN = 3
+GROUP_SILHOUETTE = 4
 
 # Collision bits: the world collides with everything; visible avatars also with each other.
 WORLD_BITS = 1
 AVATAR_BITS = 2
+# The avatars' silhouettes have contype 0 and this conaffinity, which no geom has in its
+# contype, so they collide with nothing. It is not 0 because MuJoCo builds a body's
+# bounding volume from its colliding geoms only (contype or conaffinity non-zero) and
+# mj_multiRay culls rays by that volume: a silhouette with both 0 would be missed
+# wherever it reaches beyond the collision sphere's box.
+SILHOUETTE_BITS = 4
 
 _PARKED_Z = -1000.0
 # Colours, shared with the recordings' scenes.
