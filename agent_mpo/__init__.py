@@ -58,19 +58,18 @@ def load_actor(path: str, deterministic: bool = True, seed: int = 0):
     """An evaluation actor (observe_first, select_action, observe) for a checkpoint or logdir.
 
     deterministic=True acts with the Gaussian's mean; False samples as in training.
-    Limits this process to one BLAS thread (see agent_mpo.actor.limit_blas_threads).
+    It acts fastest with one BLAS thread, which is the caller's to set
+    (agent_mpo.process_settings.limit_blas_threads, or `with one_blas_thread():`).
     """
-    from agent_mpo.actor import Actor, limit_blas_threads
-    limit_blas_threads()
+    from agent_mpo.actor import Actor
     networks, params = load_params(path)
     return Actor(networks, params, deterministic=deterministic, seed=seed)
 
 
 def actor_factory(path: str, deterministic: bool = True):
     """A `make_actor(env)` for goalcycle_suite.metrics.measure_ct: loads the checkpoint once.
-    Limits this process to one BLAS thread (see agent_mpo.actor.limit_blas_threads)."""
-    from agent_mpo.actor import Actor, limit_blas_threads
-    limit_blas_threads()
+    One BLAS thread is the caller's to set, as for load_actor."""
+    from agent_mpo.actor import Actor
     networks, params = load_params(path)
 
     def make_actor(env, seed: int = 0):

@@ -9,14 +9,13 @@ Acting runs the networks' function in NumPy (`acting_weights`, `acting_step`), o
 observation at a time. At batch 1 an XLA call costs more than its arithmetic, and it
 shares XLA's runtime and thread pool with a learner in the same process: on the 2-core
 machine the jit-compiled step took 1.0 ms alone and 2.3 ms beside the learner's thread,
-this one 0.31 ms and 0.37 ms (with one BLAS thread, see `limit_blas_threads`). tests/test_agent_core.py checks it against the learner's
+this one 0.31 ms and 0.37 ms (with one BLAS thread: agent_mpo.process_settings). tests/test_agent_core.py checks it against the learner's
 unroll and the policy head, for the LSTM and the MLP core.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Callable
 
 import numpy as np
@@ -102,18 +101,6 @@ def acting_step(weights: dict[str, np.ndarray], min_stddev: float, carry, lidar,
     return carry, belief, mean, stddev
 
 
-def limit_blas_threads() -> None:
-    """One BLAS thread in this process, for good. Acting multiplies one observation at a
-    time, where OpenBLAS's extra threads gain nothing and wait for cores that a learner or
-    other workers hold: on the 2-core machine, beside a learner thread, the actor steps
-    at 1,300 env steps/s with one BLAS thread and at 550 with OpenBLAS's default."""
-    import threadpoolctl
-    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
-    if not any(lib["user_api"] == "blas" for lib in threadpoolctl.threadpool_info()):
-        warnings.warn("limit_blas_threads: threadpoolctl finds no BLAS library in this "
-                      "process; acting may run with several BLAS threads", RuntimeWarning)
-
-
 def gaussian_log_prob(mean, stddev, x) -> float:
     """losses.gaussian_log_prob for one action, in NumPy."""
     z = (x - mean) / stddev
@@ -121,22 +108,29 @@ def gaussian_log_prob(mean, stddev, x) -> float:
 
 
 class Actor:
-    """Acts in one environment; optionally writes its experience through an adder."""
+    """Acts in one environment; optionally writes its experience through an adder.
+
+    It decides every config.action_repeat steps and repeats its action in between. What a
+    decision sees as the previous reward is the sum of the rewards since the last
+    decision (the environment's own at action_repeat 1); what it stores as its reward is
+    their sum discounted per environment step, and the learner discounts per decision.
+    """
 
     def __init__(self, networks: Networks, variables: Callable[[], Params] | Params,
                  adder: SequenceAdder | None = None, seed: int = 0,
                  deterministic: bool = False):
         self._networks = networks
+        config = networks.config
+        self._repeat = config.action_repeat
+        self._discount = config.discount
+        self._bootstrap_time_limit = config.bootstrap_time_limit
         self._source = variables if callable(variables) else (lambda: variables)
         self._params = None
         self.update()
         self._adder = adder
         self._rng = np.random.default_rng(seed)
         self._deterministic = deterministic
-        self._carry = self._initial_state()
-        self._is_first = True
-        self._pending = None
-        self._belief = None
+        self.observe_first(None)
 
     def _initial_state(self):
         zeros = np.zeros(self._networks.config.core_size, np.float32)
@@ -146,8 +140,22 @@ class Actor:
         self._carry = self._initial_state()
         self._is_first = True
         self._belief = None
+        self._pending = None
+        self._action = None
+        self._held = 0                 # environment steps the current action was sent for
+        self._window_reward = 0.0      # rewards since the last decision (the network's input)
+        self._window_return = 0.0      # the same, discounted per step (the stored reward)
+
+    def _decision_observation(self, observation):
+        if self._repeat == 1:
+            return observation
+        return {**observation, "prev_reward": np.float32(self._window_reward)}
 
     def select_action(self, observation) -> np.ndarray:
+        if self._action is not None and self._held < self._repeat:
+            self._held += 1
+            return self._action
+        observation = self._decision_observation(observation)
         state_before = self._carry
         lidar = np.asarray(observation["lidar"], np.float32)
         self._carry, self._belief, mean, stddev = acting_step(
@@ -161,17 +169,28 @@ class Actor:
             self._pending = (observation, self._is_first, np.stack(state_before), raw,
                              gaussian_log_prob(mean, stddev, raw))
         self._is_first = False
-        return np.tanh(raw).astype(np.float64)
+        self._action = np.tanh(raw).astype(np.float64)
+        self._held, self._window_reward, self._window_return = 1, 0.0, 0.0
+        return self._action
 
     def observe(self, action, next_timestep) -> None:
-        if self._adder is None or self._pending is None:
+        reward = float(next_timestep.reward or 0.0)
+        self._window_return += self._discount ** (self._held - 1) * reward
+        self._window_reward += reward
+        last = next_timestep.last()
+        if self._adder is None or self._pending is None or not (last or self._held == self._repeat):
             return
         observation, is_first, state, raw, log_prob = self._pending
         self._pending = None
-        # A time-limit end counts as terminal for the returns (documented in replay.py).
-        discount = 0.0 if next_timestep.last() else float(next_timestep.discount)
+        bootstrap = last and self._bootstrap_time_limit and float(next_timestep.discount) > 0
+        # Without bootstrapping a time-limit end counts as terminal for the returns.
+        discount = float(next_timestep.discount) if (bootstrap or not last) else 0.0
         self._adder.add(observation, is_first, state, raw, log_prob,
-                        float(next_timestep.reward), discount)
+                        self._window_return, discount)
+        if bootstrap:  # the final observation, for its value only
+            final = {**next_timestep.observation, "prev_reward": np.float32(self._window_reward)}
+            self._adder.add(final, False, np.stack(self._carry),
+                            np.zeros_like(raw), 0.0, 0.0, 0.0, acted=False)
 
     def update(self, wait: bool = False) -> None:
         """Takes the source's newest parameters (converted only when they changed)."""

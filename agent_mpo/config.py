@@ -54,8 +54,14 @@ class MPOConfig:
     epsilon_stddev: float = 7e-5
     temperature_init: float = 0.325
     alpha_init: float = 1.0
-    discount: float = 0.99387
+    discount: float = 0.99387   # per 30 Hz environment step
     retrace_lambda: float = 0.95
+    # MO-MPO action penalisation (Acme's `action_penalization`), in pre-tanh space: a second
+    # objective, cost -||u - clip(u, -bound, bound)||, with its own temperature and KL
+    # bound `action_penalty_epsilon` (0: off, the paper's table). It keeps the Gaussian's
+    # mean where tanh still tells samples apart (tanh(2) = 0.964; saturated: > 0.99).
+    action_penalty_epsilon: float = 0.0
+    action_penalty_bound: float = 2.0
 
     # Optimisation.
     critic_lr: float = 4.8e-4
@@ -71,8 +77,27 @@ class MPOConfig:
     unroll_length: int = 800
     replay_capacity: int = 256        # sequences
     min_replay_size: int = 32         # sequences before learning starts
-    samples_per_insert: float = 4.0   # learner sequences per actor sequence (0: unlimited)
+    # Learner sequences per actor sequence (0: unlimited), Reverb's SampleToInsertRatio:
+    # the learner waits when it is ahead and the embedded actor waits when it is more than
+    # `rate_limit_buffer` sampled sequences ahead (agent_mpo.replay.RateLimiter).
+    samples_per_insert: float = 4.0
+    rate_limit_buffer: float = 64.0
     param_sync_period: int = 1        # learner steps between parameter copies to actors
+    # The agent decides every `action_repeat` environment steps and holds its action in
+    # between (the environment and the CT metric stay at 30 Hz); rewards within a decision
+    # are summed with the per-step discount and the learner discounts by
+    # discount ** action_repeat per decision. 1: the paper's 30 decisions per second.
+    action_repeat: int = 1
+    # R2D2's burn-in: replayed sequences hold `burn_in` more steps before the
+    # `unroll_length` trained on; the learner unrolls them without gradient to refresh the
+    # stored recurrent state. Consecutive sequences overlap by burn_in steps.
+    burn_in: int = 0
+    # A time-limit end bootstraps from the final observation's value (False: it is treated
+    # as terminal, as the paper's table does not say otherwise).
+    bootstrap_time_limit: bool = False
+    # Every this many learner steps, the gradient norm of each loss alone (3 backward
+    # passes); the other diagnostics come with every step.
+    diagnostics_period: int = 100
 
     # Training tasks: a parameter set is kept for this many episodes (the paper: 30 to 50),
     # then resampled (ADR) and the three training-CT episodes run with the current policy.
@@ -98,9 +123,14 @@ class MPOConfig:
                              "must lie in [0, 1]")
         for name in ("core_size", "num_samples", "batch_size", "unroll_length",
                      "replay_capacity", "target_update_period", "episodes_per_task",
-                     "adr_update_every"):
+                     "adr_update_every", "action_repeat", "diagnostics_period"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        if self.burn_in < 0:
+            raise ValueError(f"burn_in={self.burn_in!r} must be >= 0")
+        if self.action_penalty_epsilon < 0 or self.action_penalty_bound <= 0:
+            raise ValueError(f"action_penalty_epsilon={self.action_penalty_epsilon!r} must be "
+                             f">= 0 and action_penalty_bound={self.action_penalty_bound!r} > 0")
         if self.unroll_length < 2:
             raise ValueError(f"unroll_length={self.unroll_length} must be >= 2 (Retrace needs a next step)")
 
@@ -139,6 +169,16 @@ class MPOConfig:
             kwargs["dropout"] = "probabilistic"
         return kwargs
 
+    @property
+    def sequence_length(self) -> int:
+        """Steps per replayed sequence: the burn-in, then the steps trained on."""
+        return self.burn_in + self.unroll_length
+
+    @property
+    def decision_discount(self) -> float:
+        """The discount between two decisions (action_repeat environment steps)."""
+        return self.discount ** self.action_repeat
+
     def replace(self, **changes) -> "MPOConfig":
         return dataclasses.replace(self, **changes)
 
@@ -162,12 +202,16 @@ class MPOConfig:
 
 PRESETS: dict[str, MPOConfig] = {
     "paper": MPOConfig(preset="paper"),
-    # Chosen by measurement on the 2-core machine (benchmarks/learner_speed.py).
-    # The paper's encoder; a 256-unit LSTM, 40-step unrolls, batches of 8 and 16 policy
-    # samples keep the actor near 1,000 steps/s and the learner well ahead of it.
+    # Chosen by measurement on the 2-core machine (benchmarks/learner_speed.py,
+    # benchmarks/learning_ladder.py; README "Why the cpu preset").
+    # The paper's encoder; a 256-unit LSTM, 40-decision unrolls after a 20-step burn-in,
+    # batches of 8 and 16 policy samples keep the actor near 1,000 steps/s. The learning
+    # signal: decisions every 4 steps (7.5 per second, so that one action moves the return),
+    # MO-MPO action penalisation (no saturated means), bootstrapping at the time limit.
     "cpu": MPOConfig(preset="cpu", core_size=256, head_size=256, num_samples=16, batch_size=8,
-                     unroll_length=40, replay_capacity=4000, min_replay_size=16,
-                     samples_per_insert=0.0, param_sync_period=10),
+                     unroll_length=40, burn_in=20, replay_capacity=4000, min_replay_size=16,
+                     samples_per_insert=12.0, param_sync_period=10, action_repeat=4,
+                     action_penalty_epsilon=1e-3, bootstrap_time_limit=True),
     "smoke": MPOConfig(preset="smoke", conv_channels=4, torso_sizes=(16, 16, 16), core_size=16,
                        head_size=16, attention_sizes=(8, 8), num_samples=4, batch_size=2,
                        unroll_length=8, replay_capacity=64, min_replay_size=2,

@@ -29,7 +29,7 @@ embedded mode's format (so either mode resumes the other's runs).
 Parameters and batches cross between processes as numpy arrays. Every actor states its
 CPUs; every process runs XLA without Eigen's matmul threads (XLA_FLAGS; the learner's
 update still runs independent operations in parallel), and environment workers, which act
-in NumPy with one BLAS thread (actor.limit_blas_threads), run JAX on CPU only
+in NumPy with one BLAS thread (process_settings.limit_blas_threads), run JAX on CPU only
 (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
 <logdir>/ray (a short folder under /tmp, linked from there, when the path is too long for
 Unix sockets) and every Ray process listens on 127.0.0.1 only: see init_ray().
@@ -53,11 +53,10 @@ from typing import Any
 import jax
 import numpy as np
 
-from agent_mpo import checkpoint
+from agent_mpo import checkpoint, process_settings
 from agent_mpo.config import MPOConfig
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"  # as run.py: no Eigen pool in matmuls
 
 WORKER_CPUS = 1
 LEARNER_CPUS = 1
@@ -199,7 +198,7 @@ def local_num_cpus(requested: int | None, num_actors: int) -> tuple[int, str | N
 
 def _actor_env(jax_platforms: str | None) -> dict[str, str]:
     """Environment variables for an actor's process."""
-    env = {"XLA_FLAGS": os.environ.get("XLA_FLAGS", DEFAULT_XLA_FLAGS),
+    env = {"XLA_FLAGS": os.environ.get("XLA_FLAGS", process_settings.XLA_FLAGS),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa"),
            "PYTHONPATH": os.pathsep.join(
                p for p in (REPO_ROOT, os.environ.get("PYTHONPATH", "")) if p)}
@@ -251,12 +250,11 @@ class ReplayActor:
     """The replay actor: a SequenceReplay with the learner's rate limits."""
 
     def __init__(self, config_json: dict, seed: int):
-        from agent_mpo.replay import SequenceReplay
+        from agent_mpo.replay import RateLimiter, make_replay
         config = MPOConfig.from_json(config_json)
         self._config = config
-        self._replay = SequenceReplay(config.replay_capacity, config.unroll_length,
-                                      config.core_size, seed=seed)
-        self._sampled = 0   # sequences handed to the learner
+        self._replay = make_replay(config, seed)
+        self._limiter = RateLimiter.for_config(config)
 
     def insert(self, fields: dict[str, np.ndarray], states: np.ndarray) -> int:
         for i in range(len(states)):
@@ -266,18 +264,14 @@ class ReplayActor:
     def sample(self, batch_size: int):
         """A batch, or None while replay holds fewer than min_replay_size sequences or the
         learner is ahead of samples_per_insert."""
-        config = self._config
-        if len(self._replay) < config.min_replay_size:
+        if not self._limiter.can_sample(len(self._replay), self._replay.inserted, batch_size):
             return None
-        if config.samples_per_insert > 0 and (
-                self._sampled + batch_size > config.samples_per_insert * self._replay.inserted):
-            return None
-        self._sampled += batch_size
+        self._limiter.sampled += batch_size
         return self._replay.sample(batch_size)
 
     def stats(self) -> dict[str, int]:
         return {"size": len(self._replay), "inserted": self._replay.inserted,
-                "sampled": self._sampled}
+                "sampled": self._limiter.sampled}
 
 
 class _ReplayFeed:
@@ -415,45 +409,103 @@ class OrchestratorActor:
         return self._orchestrator.state_dict()
 
 
-@dataclasses.dataclass
-class _EnvSlot:
-    actor: Any
-    adder: Any
-    assignment: Any = None
-    env: Any = None
-    timestep: Any = None
-    completed: int = 0      # episodes of the assignment finished
-    score: float = 0.0
+class _RemoteOrchestrator:
+    """The acting loop's Orchestrator, as calls to the orchestrator actor."""
+
+    def __init__(self, handle):
+        self._handle = handle
+
+    def next_assignment(self):
+        import ray
+        return ray.get(self._handle.next_assignment.remote())
+
+    def report(self, assignment, ct) -> dict:
+        import ray
+        return ray.get(self._handle.report.remote(assignment, ct))
+
+
+class _ChunkProgress:
+    """The acting loop's Progress for one run() chunk: its counts go back to the driver."""
+
+    def __init__(self, stop: threading.Event):
+        self._stop = stop
+        self.out = {"steps": 0, "episodes": 0, "scores": [], "coplayer_in_lidar": [],
+                    "ct_steps": 0}
+
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    def count_step(self) -> None:
+        self.out["steps"] += 1
+
+    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
+        self.out["episodes"] += 1
+        self.out["scores"].append(score)
+        self.out["coplayer_in_lidar"].append(coplayer_in_lidar)
+
+    def count_ct_step(self) -> None:
+        self.out["ct_steps"] += 1
+
+
+class _ProgressSwitch:
+    """What a world reports to: the chunk being run (a world outlives its chunks)."""
+
+    def __init__(self, stop: threading.Event):
+        self.chunk = _ChunkProgress(stop)
+
+    def stop_requested(self) -> bool:
+        return self.chunk.stop_requested()
+
+    def count_step(self) -> None:
+        self.chunk.count_step()
+
+    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
+        self.chunk.count_episode(score, coplayer_in_lidar)
+
+    def count_ct_step(self) -> None:
+        self.chunk.count_ct_step()
 
 
 class EnvWorker:
-    """An environment worker actor: steps its environments round-robin in run() chunks."""
+    """An environment worker actor: steps its worlds (agent_mpo.acting_loop) in turn, in
+    run() chunks."""
 
     def __init__(self, config_json: dict, seed: int, index: int, incarnation: int, envs: int,
                  replay, learner, orchestrator):
         import ray
 
-        from agent_mpo.actor import Actor, limit_blas_threads
+        from agent_mpo.acting_loop import TrainingWorld
+        from agent_mpo.actor import Actor
+        from agent_mpo.process_settings import limit_blas_threads
         from agent_mpo.networks import Networks
-        from agent_mpo.replay import SequenceAdder
-        limit_blas_threads()
+        from agent_mpo.replay import make_adder
+        limit_blas_threads()  # this worker's own process
         self._config = config = MPOConfig.from_json(config_json)
-        self._replay, self._learner, self._orchestrator = replay, learner, orchestrator
+        self._replay, self._learner = replay, learner
         self._networks = Networks(config, action_dim=5)
         self._stop = threading.Event()
         self._seed, self._index, self._incarnation = seed, index, incarnation
         version, (ref,) = ray.get(learner.get_variables.remote(-1))
         self._version, self._params = version, ray.get(ref)
         self._variables_request = None
-        self._outbox = _Outbox(config.unroll_length)
-        self._slots = []
+        self._outbox = _Outbox(config.sequence_length)
+        self._progress = _ProgressSwitch(self._stop)
+        remote_orchestrator = _RemoteOrchestrator(orchestrator)
+        self._actors, self._worlds = [], []
         for slot in range(envs):
-            adder = SequenceAdder(self._outbox)
-            actor = Actor(self._networks, lambda: self._params, adder=adder,
+            actor = Actor(self._networks, lambda: self._params,
+                          adder=make_adder(self._outbox, config),
                           seed=worker_seed(seed, index, incarnation, slot))
-            self._slots.append(_EnvSlot(actor=actor, adder=adder))
-        self._next_slot = 0
+            self._actors.append(actor)
+            self._worlds.append(TrainingWorld(config, actor, remote_orchestrator,
+                                              self._progress, self._make_ct_actor))
+        self._next_world = 0
         self._steps = 0          # this incarnation's steps (for the refresh period)
+
+    def _make_ct_actor(self, assignment):
+        from agent_mpo.actor import Actor
+        seed = worker_seed(self._seed, self._index, self._incarnation, 1000 + assignment.index)
+        return Actor(self._networks, self._params, seed=seed)
 
     def pid(self) -> int:
         return os.getpid()
@@ -475,92 +527,28 @@ class EnvWorker:
         if result is not None:
             version, (ref,) = result
             self._params, self._version = ray.get(ref), version
-            for slot in self._slots:
-                slot.actor.update()
+            for actor in self._actors:
+                actor.update()
 
     def run(self, steps: int) -> dict[str, Any]:
-        """`steps` training steps (fewer if stopped) over the slots in turn, the training
+        """`steps` training steps (fewer if stopped) over the worlds in turn, the training
         CT of every parameter set finished on the way; ships the sequences before
         returning, so that the steps counted match the data in replay."""
         import ray
-        out = {"steps": 0, "episodes": 0, "scores": [], "ct_steps": 0}
+        self._progress.chunk = chunk = _ChunkProgress(self._stop)
         try:
-            while out["steps"] < steps and not self._stop.is_set():
-                slot = self._slots[self._next_slot]
-                self._next_slot = (self._next_slot + 1) % len(self._slots)
-                self._step(slot, out)
+            while chunk.out["steps"] < steps and not self._stop.is_set():
+                world = self._worlds[self._next_world]
+                self._next_world = (self._next_world + 1) % len(self._worlds)
+                world.step()
+                self._steps += 1
+                if self._steps % PARAMETER_REFRESH_STEPS == 0:
+                    self._refresh()
         finally:
             shipment = self._outbox.drain()
             if shipment is not None:
                 ray.get(self._replay.insert.remote(*shipment))
-        return out
-
-    def _step(self, slot: _EnvSlot, out: dict) -> None:
-        import ray
-
-        from goalcycle_suite import suite
-        if slot.env is None:
-            slot.assignment = ray.get(self._orchestrator.next_assignment.remote())
-            slot.env = suite.load("goalcycle", self._config.task, task_kwargs={
-                "random": slot.assignment.world_seed, **slot.assignment.task_kwargs})
-            slot.completed, slot.timestep = 0, None
-        if slot.timestep is None or slot.timestep.last():
-            slot.timestep = slot.env.reset()
-            slot.actor.observe_first(slot.timestep)
-            slot.score = 0.0
-        action = slot.actor.select_action(slot.timestep.observation)
-        slot.timestep = slot.env.step(action)
-        slot.actor.observe(action, slot.timestep)
-        slot.score += float(slot.timestep.reward)
-        out["steps"] += 1
-        self._steps += 1
-        if self._steps % PARAMETER_REFRESH_STEPS == 0:
-            self._refresh()
-        if slot.timestep.last():
-            out["episodes"] += 1
-            out["scores"].append(slot.score)
-            slot.completed += 1
-            if slot.completed == slot.assignment.episodes:
-                self._training_ct(slot, out)
-
-    def _training_ct(self, slot: _EnvSlot, out: dict) -> None:
-        """The set's three training-CT episodes with the current parameters; reported."""
-        import ray
-
-        from agent_mpo.actor import Actor
-        from agent_mpo.adr import training_ct
-        assignment = slot.assignment
-        slot.env.close()
-        slot.env, slot.assignment = None, None
-        params = self._params
-        seed = worker_seed(self._seed, self._index, self._incarnation, 1000 + assignment.index)
-
-        def make_actor(env):
-            return _StoppableActor(Actor(self._networks, params, seed=seed), self._stop, out)
-        try:
-            ct = training_ct(make_actor, self._config, assignment)
-        except _Stopped:
-            return  # the set is not reported
-        ray.get(self._orchestrator.report.remote(assignment, ct))
-
-
-class _StoppableActor:
-    """A training-CT actor: counts its steps (not training data) and stops with the worker."""
-
-    def __init__(self, actor, stop: threading.Event, out: dict):
-        self._actor, self._stop, self._out = actor, stop, out
-
-    def observe_first(self, timestep):
-        self._actor.observe_first(timestep)
-
-    def select_action(self, observation):
-        if self._stop.is_set():
-            raise _Stopped
-        self._out["ct_steps"] += 1
-        return self._actor.select_action(observation)
-
-    def observe(self, action, next_timestep):
-        self._actor.observe(action, next_timestep)
+        return chunk.out
 
 
 def _remote_classes():
@@ -719,7 +707,7 @@ def train_distributed(args, config: MPOConfig) -> int:
         print(f"Ray: local, {num_cpus} logical CPUs, listening on 127.0.0.1 only; "
               f"its logs: {temp_dir}")
 
-    from agent_mpo.run import ScalarLog
+    from agent_mpo.scalar_log import ScalarLog
     log = ScalarLog(args.logdir)
     bar = tqdm.tqdm(total=args.steps, initial=counters["env_steps"], unit="step",
                     dynamic_ncols=True)
@@ -758,12 +746,15 @@ class _Progress:
     def __init__(self, counters: dict):
         self.counters = counters
         self.recent_scores: list[float] = []
+        self.recent_coplayer_in_lidar: list[float] = []
 
     def add(self, result: dict) -> None:
         self.counters["env_steps"] += result["steps"]
         self.counters["episodes"] += result["episodes"]
         self.counters["ct_steps"] += result["ct_steps"]
         self.recent_scores = (self.recent_scores + list(result["scores"]))[-20:]
+        self.recent_coplayer_in_lidar = (self.recent_coplayer_in_lidar
+                                         + list(result["coplayer_in_lidar"]))[-20:]
 
 
 def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
@@ -827,8 +818,10 @@ def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
         now = time.time()
         if now - last_log >= args.log_every or moved:
             last_log = now
+            seen = progress.recent_coplayer_in_lidar
             row = {"env_steps": steps, "learner_steps": learner_steps,
                    "episodes": counters["episodes"], "score": score,
+                   "acting_coplayer_in_lidar": float(np.mean(seen)) if seen else float("nan"),
                    "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
                    **metrics, **orchestrator, "worker_restarts": cluster.restarts}
             if moved:

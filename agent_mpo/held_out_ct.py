@@ -70,6 +70,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", help="JSON file to write (default PATH/ct.json for a logdir, "
                                       "else beside the checkpoint)")
     args = parser.parse_args(argv)
+    from agent_mpo.process_settings import limit_blas_threads
+    limit_blas_threads()  # this process acts one observation at a time
     if args.seeds < 1:
         parser.error(f"--seeds={args.seeds} must be >= 1")
     if args.first_seed < 0:

@@ -56,7 +56,8 @@ def init_state(networks: Networks, key: jax.Array) -> TrainingState:
     config = networks.config
     key, init_key = jax.random.split(key)
     params = networks.init(init_key)
-    duals = losses.init_duals(networks.action_dim, config.temperature_init, config.alpha_init)
+    duals = losses.init_duals(networks.action_dim, config.temperature_init, config.alpha_init,
+                              action_penalisation=config.action_penalty_epsilon > 0)
     actor_tx, critic_tx, dual_tx = make_optimisers(config)
     # A copy, not the same buffers: the update donates its input state.
     target_params = jax.tree.map(jnp.copy, params)
@@ -79,19 +80,32 @@ def make_loss(networks: Networks):
     config = networks.config
     n = config.num_samples
 
-    def loss_fn(actor_params, critic_params, duals, target_params, batch, carry, key):
+    def loss_fn(actor_params, critic_params, duals, target_params, batch, carry, key,
+                loss_weights=(1.0, 1.0, 1.0)):
         params = {**actor_params, "critic": critic_params}
+        target_carry = carry
+        if config.burn_in:
+            # R2D2's burn-in: refresh the stored state over the first steps, no gradient.
+            burn = {k: v[:config.burn_in] for k, v in batch.items()}
+            _, carry = networks.unroll(params, carry, burn["lidar"], burn["prev_reward"],
+                                       burn["is_first"])
+            _, target_carry = networks.unroll(target_params, target_carry, burn["lidar"],
+                                              burn["prev_reward"], burn["is_first"])
+            carry = jax.lax.stop_gradient(carry)
+            target_carry = jax.lax.stop_gradient(target_carry)
+            batch = {k: v[config.burn_in:] for k, v in batch.items()}
         t, b = batch["reward"].shape
         flat = lambda x: x.reshape((t * b,) + x.shape[2:])
         unflat = lambda x: x.reshape((t, b) + x.shape[1:])
         beliefs, _ = networks.unroll(params, carry, batch["lidar"], batch["prev_reward"],
                                      batch["is_first"])
-        target_beliefs, _ = networks.unroll(target_params, carry, batch["lidar"],
+        target_beliefs, _ = networks.unroll(target_params, target_carry, batch["lidar"],
                                             batch["prev_reward"], batch["is_first"])
         beliefs = flat(beliefs)                                        # (T*B, H)
         target_beliefs = jax.lax.stop_gradient(flat(target_beliefs))
         actions = flat(batch["action"])                                # (T*B, D), pre-tanh
         embedded = embed_action(actions)
+        acted = batch["acted"] if "acted" in batch else jnp.ones((t, b), bool)
 
         # Target policy and critic: N samples per state for v and for the E-step.
         target_mean, target_stddev = networks.policy(target_params, target_beliefs)
@@ -102,20 +116,25 @@ def make_loss(networks: Networks):
         q_taken_target = networks.critic(target_params, target_beliefs, embedded)
         log_rhos = (losses.gaussian_log_prob(target_mean, target_stddev, actions)
                     - flat(batch["behaviour_log_prob"]))
+        # A bootstrap-only step (no action) cuts the trace: c = 0 there.
+        log_rhos = jnp.where(flat(acted), log_rhos, -1e30)
         targets = losses.retrace_targets(
             unflat(q_taken_target), unflat(v), batch["reward"],
-            config.discount * batch["discount"], unflat(log_rhos),
+            config.decision_discount * batch["discount"], unflat(log_rhos),
             config.retrace_lambda)                                     # (T-1, B)
 
         q_online = unflat(networks.critic(params, beliefs, embedded))
-        critic_loss = losses.critic_loss(q_online[:-1], jax.lax.stop_gradient(targets))
+        critic_mask = acted[:-1]
+        critic_loss = losses.critic_loss(q_online[:-1], jax.lax.stop_gradient(targets),
+                                         critic_mask)
 
         online_mean, online_stddev = networks.policy(params, beliefs)
         policy_loss, mpo_stats = losses.mpo_loss(
             online_mean, online_stddev,
             jax.lax.stop_gradient(target_mean), jax.lax.stop_gradient(target_stddev),
             samples, sampled_q, duals, config.epsilon, config.epsilon_mean,
-            config.epsilon_stddev)
+            config.epsilon_stddev, penalty_epsilon=config.action_penalty_epsilon,
+            penalty_bound=config.action_penalty_bound)
 
         if config.attention:
             predicted = unflat(networks.attention(params, beliefs, embedded))
@@ -123,13 +142,59 @@ def make_loss(networks: Networks):
                                               batch["avatar_visible"])
         else:
             attention = jnp.zeros(())
-        total = policy_loss + critic_loss + config.attention_weight * attention
+        w_policy, w_critic, w_attention = loss_weights
+        total = (w_policy * policy_loss + w_critic * critic_loss
+                 + w_attention * config.attention_weight * attention)
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss,
                    "attention_loss": attention, "q_mean": q_online.mean(),
-                   "target_mean": targets.mean(), **mpo_stats}
+                   "target_mean": targets.mean(), **mpo_stats,
+                   **learning_signal(online_mean, samples, sampled_q, q_online[:-1], targets,
+                                     critic_mask, batch["lidar"])}
         return total, metrics
 
     return loss_fn
+
+
+ACTION_NAMES = ("forward", "strafe", "turn", "look", "jump")  # the action's dimensions
+SATURATED = 0.99  # |tanh(mean)| above this: the dimension's samples all act alike
+
+
+def learning_signal(online_mean, samples, sampled_q, q_online, targets, mask, lidar):
+    """Diagnostics of whether the learner can still tell actions apart, per batch:
+    saturation/<dim>: share of states whose |tanh(mean)| > 0.99; action_spread: the
+    stddev over the N samples of tanh(u) (what exploration the environment sees);
+    q_spread: the stddev of Q over the samples, beside td_error, the mean |target - Q|;
+    coplayer_in_lidar: share of steps with a co-player in some LIDAR ray."""
+    mask = jnp.asarray(mask, jnp.float32)
+    out = {f"saturation/{name}": jnp.mean(jnp.abs(jnp.tanh(online_mean[:, d])) > SATURATED)
+           for d, name in enumerate(ACTION_NAMES[:online_mean.shape[-1]])}
+    out["action_spread"] = jnp.mean(jnp.std(jnp.tanh(samples), axis=0))
+    out["q_spread"] = jnp.mean(jnp.std(sampled_q, axis=0))
+    out["td_error"] = (jnp.sum(mask * jnp.abs(targets - q_online))
+                       / jnp.maximum(jnp.sum(mask), 1.0))
+    out["coplayer_in_lidar"] = jnp.mean(jnp.max(lidar[..., 3], axis=(-2, -1)) > 0.5)
+    return jax.lax.stop_gradient(out)
+
+
+def make_gradient_norms(networks: Networks):
+    """(state, batch, carry) -> the global gradient norm of each loss alone (policy,
+    critic, attention x weight) over all parameters, and over the shared torso."""
+    loss_fn = make_loss(networks)
+    grad_fn = jax.grad(loss_fn, argnums=(0, 1), has_aux=True)
+
+    def norms(state: TrainingState, batch, carry):
+        _, key = jax.random.split(state.key)
+        out = {}
+        for name, weights in (("policy", (1.0, 0.0, 0.0)), ("critic", (0.0, 1.0, 0.0)),
+                              ("attention", (0.0, 0.0, 1.0))):
+            (g_actor, g_critic), _ = grad_fn(_actor_part(state.params), state.params["critic"],
+                                             state.duals, state.target_params, batch, carry,
+                                             key, weights)
+            out[f"grad_norm/{name}"] = optax.tree.norm((g_actor, g_critic))
+            out[f"grad_norm/{name}_torso"] = optax.tree.norm(g_actor["torso"])
+        return out
+
+    return norms
 
 
 def make_update(networks: Networks):
@@ -156,6 +221,8 @@ def make_update(networks: Networks):
         steps = state.steps + 1
         target_params = jax.lax.cond(steps % config.target_update_period == 0,
                                      lambda: params, lambda: state.target_params)
+        metrics = {**metrics, "grad_norm/actor": optax.tree.norm(g_actor),
+                   "grad_norm/critic_head": optax.tree.norm(g_critic)}
         return state._replace(params=params, target_params=target_params, duals=duals,
                               actor_opt=actor_opt, critic_opt=critic_opt, dual_opt=dual_opt,
                               steps=steps, key=key), metrics
@@ -172,6 +239,8 @@ class Learner:
         self._replay = replay
         self.state = state if state is not None else init_state(networks, jax.random.PRNGKey(seed))
         self._update = jax.jit(make_update(networks), donate_argnums=0)
+        self._gradient_norms = jax.jit(make_gradient_norms(networks))
+        self._last_gradient_norms: dict = {}
         self._published = jax.device_get(self.state.params)
         self.last_metrics: dict[str, float] = {}
         # A host-side count: other threads may read it while an update donates the state.
@@ -180,7 +249,12 @@ class Learner:
     def step(self) -> dict[str, float]:
         batch, carry = self._replay.sample(self.networks.config.batch_size)
         carry = (jnp.asarray(carry[0]), jnp.asarray(carry[1]))
+        # Not on the first step: its own compilation would delay the first update.
+        period = self.networks.config.diagnostics_period
+        if self._steps % period == period - 1:
+            self._last_gradient_norms = self._gradient_norms(self.state, batch, carry)
         self.state, metrics = self._update(self.state, batch, carry)
+        metrics = {**metrics, **self._last_gradient_norms}
         self.last_metrics = metrics
         self._steps += 1
         return metrics

@@ -161,11 +161,14 @@ class MPODuals(NamedTuple):
         Lagrange multipliers of the mean KL constraints.
       log_alpha_stddev: [D] (or [1]) parameters of the multipliers of the
         stddev (covariance) KL constraints.
+      log_penalty_temperature: [] the temperature of MO-MPO's action-penalty
+        objective, or None without action penalisation.
     """
 
     log_temperature: Array
     log_alpha_mean: Array
     log_alpha_stddev: Array
+    log_penalty_temperature: Array | None = None
 
 
 def inverse_softplus(value: float) -> float:
@@ -183,6 +186,7 @@ def init_duals(
     alpha_init: float = ALPHA_INIT,
     per_dim_constraining: bool = True,
     dtype=jnp.float32,
+    action_penalisation: bool = False,
 ) -> MPODuals:
     """Initial duals: temperature 0.325 and alphas 1 (the paper's values).
 
@@ -193,6 +197,8 @@ def init_duals(
       per_dim_constraining: one multiplier per action dimension (shape [D]) if
         True, else a single one (shape [1]).
       dtype: dtype of the parameters.
+      action_penalisation: also a penalty temperature (initialised as the
+        temperature, as Acme does).
 
     Returns:
       `MPODuals` whose softplus-values equal the requested initial values.
@@ -202,6 +208,8 @@ def init_duals(
         log_temperature=jnp.asarray(inverse_softplus(temperature_init), dtype),
         log_alpha_mean=jnp.full(shape, inverse_softplus(alpha_init), dtype),
         log_alpha_stddev=jnp.full(shape, inverse_softplus(alpha_init), dtype),
+        log_penalty_temperature=(jnp.asarray(inverse_softplus(temperature_init), dtype)
+                                 if action_penalisation else None),
     )
 
 
@@ -220,10 +228,13 @@ def clip_duals(duals: MPODuals) -> MPODuals:
 
     Apply after each optimiser step on the duals.
     """
+    penalty = duals.log_penalty_temperature
     return MPODuals(
         log_temperature=jnp.maximum(MIN_LOG_TEMPERATURE, duals.log_temperature),
         log_alpha_mean=jnp.maximum(MIN_LOG_ALPHA, duals.log_alpha_mean),
         log_alpha_stddev=jnp.maximum(MIN_LOG_ALPHA, duals.log_alpha_stddev),
+        log_penalty_temperature=(None if penalty is None
+                                 else jnp.maximum(MIN_LOG_TEMPERATURE, penalty)),
     )
 
 
@@ -246,6 +257,8 @@ def mpo_loss(
     epsilon_mean: float = EPSILON_MEAN,
     epsilon_stddev: float = EPSILON_STDDEV,
     per_dim_constraining: bool = True,
+    penalty_epsilon: float = 0.0,
+    penalty_bound: float = 1.0,
 ) -> Tuple[Array, Dict[str, Array]]:
     """Decoupled MPO loss (policy, KL penalties and dual losses), as in Acme.
 
@@ -270,8 +283,15 @@ def mpo_loss(
     loss_policy + loss_kl; the duals only from loss_temperature + loss_alpha.
     Sampled actions, Q values and the target distribution are constants.
 
-    Unlike Acme's default this has no MO-MPO action penalisation (the paper's
-    actions are squashed by tanh, so they are never out of bounds).
+    MO-MPO action penalisation (Acme's `action_penalization`), when
+    `duals.log_penalty_temperature` is set and `penalty_epsilon` > 0: a second
+    objective whose value is the cost -||a_i - clip(a_i, -bound, bound)|| of each
+    pre-tanh sample gets its own E-step (temperature, KL bound penalty_epsilon);
+    its weights are added to the task's before the M-step, and its temperature
+    loss to the temperature loss. The paper squashes actions with tanh, so they
+    are never out of bounds; the penalty keeps the pre-tanh mean where tanh
+    still tells samples apart (an unbounded mean saturates: every sample then
+    maps to the same action and the E-step has nothing to choose between).
 
     Args:
       online_mean: [B, D] mean of the online policy (any leading batch shape
@@ -326,6 +346,20 @@ def mpo_loss(
     )
     weights = jax.lax.stop_gradient(weights)
     loss_temperature = jnp.mean(temperature_loss_per_state)
+    task_weights = weights  # the diagnostics below describe the task objective's E-step
+    penalised = duals.log_penalty_temperature is not None and penalty_epsilon > 0
+    if penalised:
+        penalty_temperature = jax.nn.softplus(duals.log_penalty_temperature) + MPO_FLOAT_EPSILON
+        out_of_bound = sampled_actions - jnp.clip(sampled_actions, -penalty_bound, penalty_bound)
+        cost = -jnp.linalg.norm(out_of_bound, axis=-1)  # [N, B]
+        penalty_loss_per_state, penalty_weights, _ = rlax.mpo_compute_weights_and_temperature_loss(
+            cost,
+            rlax.LagrangePenalty(alpha=penalty_temperature, epsilon=penalty_epsilon),
+            projection_operator=_identity,
+            sample_axis=0,
+        )
+        weights = weights + jax.lax.stop_gradient(penalty_weights)
+        loss_temperature = loss_temperature + jnp.mean(penalty_loss_per_state)
 
     # ---- M-step: weighted maximum likelihood with decoupled policies.
     # Fixed stddev (target) -> gradient reaches the online mean only.
@@ -360,11 +394,11 @@ def mpo_loss(
     loss = loss_policy + loss_kl + loss_alpha + loss_temperature
 
     # ---- Diagnostics (no gradients needed).
-    safe_w = jnp.maximum(weights, 1e-30)
-    weights_entropy = -jnp.sum(weights * jnp.log(safe_w), axis=0)  # [B]
+    safe_w = jnp.maximum(task_weights, 1e-30)
+    weights_entropy = -jnp.sum(task_weights * jnp.log(safe_w), axis=0)  # [B]
     # KL(w || uniform) = log N - H(w), the realised E-step KL (Acme's kl_q).
     kl_nonparametric = jnp.log(float(num_samples)) - weights_entropy
-    ess = 1.0 / jnp.sum(jnp.square(weights), axis=0)  # [B]
+    ess = 1.0 / jnp.sum(jnp.square(task_weights), axis=0)  # [B]
     kl_mean_total = kl_mean.sum(-1) if per_dim_constraining else kl_mean
     kl_stddev_total = kl_stddev.sum(-1) if per_dim_constraining else kl_stddev
     stats = {
@@ -391,6 +425,9 @@ def mpo_loss(
         "pi_stddev_min": jnp.mean(jnp.min(online_stddev, axis=-1)),
         "pi_stddev_max": jnp.mean(jnp.max(online_stddev, axis=-1)),
     }
+    if penalised:
+        stats["penalty_temperature"] = penalty_temperature
+        stats["out_of_bound_samples"] = jnp.mean(jnp.any(out_of_bound != 0, axis=-1))
     return loss, stats
 
 
@@ -457,19 +494,24 @@ def retrace_targets(
     return fn(q_taken[1:-1], v[1:], rewards[:-1], discounts[:-1], c[1:-1])
 
 
-def critic_loss(q_online_taken: Array, targets: Array) -> Array:
+def critic_loss(q_online_taken: Array, targets: Array, mask: Array | None = None) -> Array:
     """0.5 * mean squared error between Q_online(s_t, a_t) and the targets.
 
     Args:
       q_online_taken: [T-1, B] online critic at the actions taken, t = 0..T-2.
       targets: [T-1, B] e.g. from `retrace_targets` (treated as constants).
+      mask: optional [T-1, B], 1 where a target exists (0: e.g. a step kept only
+        to bootstrap from); the mean is then over the masked-in steps.
 
     Returns:
       [] loss, averaged over time and batch.
     """
     chex.assert_equal_shape([q_online_taken, targets])
     td = jax.lax.stop_gradient(targets) - q_online_taken
-    return jnp.mean(0.5 * jnp.square(td))
+    if mask is None:
+        return jnp.mean(0.5 * jnp.square(td))
+    mask = jnp.asarray(mask, td.dtype)
+    return jnp.sum(mask * 0.5 * jnp.square(td)) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 # --------------------------------------------------------------------------

@@ -2,9 +2,12 @@
 
 The actor's stream is cut into sequences of `unroll_length` steps every `period` steps.
 Sequences may cross episode boundaries: `is_first` marks where the learner's unroll
-resets the recurrent state, and a zero `discount` ends the returns there (episodes end on
-a time limit, which is treated as terminal). Each sequence carries the recurrent state the
-actor had before its first step, so the learner's unroll starts where acting was.
+resets the recurrent state, and a zero `discount` ends the returns there. An episode that
+ends on its time limit is either terminal (discount 0 at its last decision) or, with
+config.bootstrap_time_limit, followed by one step that holds the final observation with
+`acted` 0: the learner bootstraps from its value and trains no Q on it. Each sequence
+carries the recurrent state the actor had before its first step, so the learner's unroll
+starts where acting was (after config.burn_in steps of refreshing it, R2D2's burn-in).
 
 Storage is a preallocated ring buffer (LIDAR as float16: values lie in [0, 1]) sampled
 uniformly; one lock makes `insert` and `sample` safe across the actor and learner threads.
@@ -27,6 +30,7 @@ FIELDS = {
     "behaviour_log_prob": ((), np.float32),
     "reward": ((), np.float32),
     "discount": ((), np.float32),          # 0 where the episode ended, else 1
+    "acted": ((), np.bool_),               # False: a time-limit bootstrap step, no action
 }
 
 
@@ -84,13 +88,16 @@ class SequenceAdder:
         self._states: list[np.ndarray] = []
 
     def add(self, observation, is_first: bool, state: np.ndarray, action: np.ndarray,
-            behaviour_log_prob: float, reward: float, discount: float) -> None:
-        """One step: the observation acted on, the state before it, and what followed."""
+            behaviour_log_prob: float, reward: float, discount: float,
+            acted: bool = True) -> None:
+        """One step: the observation acted on, the state before it, and what followed
+        (acted=False: the final observation of an episode cut by its time limit, kept for
+        its value; action, log-probability, reward and discount are then 0)."""
         self._steps.append({
             "lidar": observation["lidar"], "prev_reward": observation["prev_reward"],
             "avatar": observation["avatar"], "avatar_visible": observation["avatar_visible"],
             "is_first": is_first, "action": action, "behaviour_log_prob": behaviour_log_prob,
-            "reward": reward, "discount": discount})
+            "reward": reward, "discount": discount, "acted": acted})
         self._states.append(state)
         if len(self._steps) == self._length:
             sequence = {name: np.stack([np.asarray(s[name], dtype=FIELDS[name][1])
@@ -98,3 +105,41 @@ class SequenceAdder:
             self._replay.insert(sequence, self._states[0])
             del self._steps[:self._period]
             del self._states[:self._period]
+
+
+def make_replay(config, seed: int = 0) -> SequenceReplay:
+    """The replay a configuration trains from: sequences of burn_in + unroll_length steps."""
+    return SequenceReplay(config.replay_capacity, config.sequence_length, config.core_size,
+                          seed=seed)
+
+
+def make_adder(replay, config) -> SequenceAdder:
+    """An adder for `replay` (any object with `length` and `insert`): a new sequence every
+    unroll_length steps, so that consecutive ones overlap by the burn-in."""
+    return SequenceAdder(replay, period=config.unroll_length)
+
+
+class RateLimiter:
+    """Reverb's SampleToInsertRatio for one run: sampled sequences stay within
+    `buffer` of samples_per_insert x inserted ones, once replay holds min_size. The counts
+    are this process's (a resumed run refills its replay), and samples_per_insert 0 lets
+    both sides run free."""
+
+    def __init__(self, samples_per_insert: float, min_size: int, buffer: float):
+        self.samples_per_insert, self.min_size, self.buffer = samples_per_insert, min_size, buffer
+        self.sampled = 0
+
+    def can_sample(self, size: int, inserted: int, batch_size: int) -> bool:
+        if size < self.min_size:
+            return False
+        return (self.samples_per_insert <= 0
+                or self.sampled + batch_size <= self.samples_per_insert * inserted + self.buffer)
+
+    def can_insert(self, size: int, inserted: int) -> bool:
+        if self.samples_per_insert <= 0 or size < self.min_size:
+            return True
+        return self.samples_per_insert * (inserted + 1) - self.sampled <= self.buffer
+
+    @classmethod
+    def for_config(cls, config) -> "RateLimiter":
+        return cls(config.samples_per_insert, config.min_replay_size, config.rate_limit_buffer)

@@ -17,15 +17,10 @@ preset's task otherwise). Its state (ADR ranges and queues) is checkpointed with
 
 from __future__ import annotations
 
-import os
-
-# No Eigen thread pool inside XLA's matmuls (XLA still runs a computation's independent
-# operations in parallel: the cpu-preset update alone keeps about 1.8 of 2 cores busy).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-
 import argparse
 import faulthandler
 import json
+import os
 import queue
 import signal
 import sys
@@ -40,12 +35,15 @@ import numpy as np
 import tqdm
 
 from agent_mpo import checkpoint
-from agent_mpo.actor import Actor, limit_blas_threads
-from agent_mpo.adr import Orchestrator, training_ct
+from agent_mpo.acting_loop import TrainingWorld
+from agent_mpo.actor import Actor
+from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
+from agent_mpo.adr import Orchestrator
 from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
-from agent_mpo.replay import SequenceAdder, SequenceReplay
+from agent_mpo.replay import RateLimiter, make_adder, make_replay
+from agent_mpo.scalar_log import ScalarLog
 
 
 def parse_args(argv=None):
@@ -96,14 +94,15 @@ def parse_args(argv=None):
 
 
 class Training:
-    """The shared state of one embedded run: replay, learner, counters and stop flag."""
+    """The shared state of one embedded run: replay, learner, counters and stop flag. It is
+    also the acting loop's Progress and Orchestrator (thread-safe, under `lock`)."""
 
     def __init__(self, config: MPOConfig, logdir: str, seed: int):
         self.config = config
         self.logdir = logdir
         self.networks = Networks(config, action_dim=5)
-        self.replay = SequenceReplay(config.replay_capacity, config.unroll_length,
-                                     config.core_size, seed=seed)
+        self.replay = make_replay(config, seed)
+        self.rate_limiter = RateLimiter.for_config(config)
         key = jax.random.PRNGKey(seed)
         # Loading needs only the state's structure and shapes; a fresh state is initialised
         # as one compiled computation (op by op took ~6 s on the 2-core machine).
@@ -125,6 +124,7 @@ class Training:
         self.lock = threading.Lock()        # counters and scores (the actor, every step)
         self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
         self.recent_scores: list[float] = []
+        self.recent_coplayer_in_lidar: list[float] = []  # per episode, share of its steps
         # What the main thread shows and logs, handed over without it taking a lock: a
         # KeyboardInterrupt between a lock's acquire and its `with` body can leave the lock
         # held (CPython bpo-29988), and the actor thread would then wait for it forever.
@@ -139,111 +139,85 @@ class Training:
             state = jax.device_get(self.learner.state)
         return checkpoint.save(self.logdir, state, self.config, counters)
 
+    # ---- the acting loop's Progress and Orchestrator (agent_mpo.acting_loop) ----------
+
+    def stop_requested(self) -> bool:
+        return self.stop.is_set()
+
+    def count_step(self) -> None:
+        with self.lock:
+            self.counters["env_steps"] += 1
+
+    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
+        with self.lock:
+            self.counters["episodes"] += 1
+            self.recent_scores = (self.recent_scores + [score])[-20:]
+            self.recent_coplayer_in_lidar = (self.recent_coplayer_in_lidar
+                                             + [coplayer_in_lidar])[-20:]
+
+    def count_ct_step(self) -> None:
+        with self.lock:
+            self.counters["ct_steps"] += 1
+
+    def next_assignment(self):
+        with self.lock:
+            assignment = self.orchestrator.next_assignment()
+            self.orchestrator_scalars = self.orchestrator.scalars()
+        return assignment
+
+    def report(self, assignment, ct) -> dict:
+        with self.lock:
+            moved = self.orchestrator.report(assignment, ct)
+            self.orchestrator_scalars = self.orchestrator.scalars()
+        if moved:
+            self.moved_boundaries.put(moved)
+        return moved
+
+
+PARAMETER_REFRESH_STEPS = 100  # the actor's steps between taking the learner's newest
+
 
 def act(training: Training, seed: int, total_steps: int) -> None:
-    """The actor thread: for each parameter set, train for its episodes (writing
-    sequences and refreshing parameters), then measure its training CT."""
-    from goalcycle_suite import suite
+    """The actor thread: the acting loop in one world until --steps (the last episode
+    stops at the step budget), taking the learner's parameters every 100 steps and
+    waiting while the learner is behind config.samples_per_insert."""
     try:
         config = training.config
-        adder = SequenceAdder(training.replay)
-        actor = Actor(training.networks, training.learner.get_variables, adder=adder, seed=seed)
+        actor = Actor(training.networks, training.learner.get_variables,
+                      adder=make_adder(training.replay, config), seed=seed)
         # The training-CT episodes use the current policy as it acts in training (sampling).
-        make_ct_actor = lambda env: _CountingActor(
-            Actor(training.networks, training.learner.get_variables(), seed=seed), training)
-        while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
-            with training.lock:
-                assignment = training.orchestrator.next_assignment()
-                training.orchestrator_scalars = training.orchestrator.scalars()
-            env = suite.load("goalcycle", config.task,
-                             task_kwargs={"random": assignment.world_seed, **assignment.task_kwargs})
-            completed = 0
-            try:
-                while (completed < assignment.episodes and not training.stop.is_set()
-                       and training.counters["env_steps"] < total_steps):
-                    completed += _train_episode(training, env, actor, total_steps)
-            finally:
-                env.close()
-            if completed == assignment.episodes:
-                try:
-                    ct = training_ct(make_ct_actor, config, assignment)
-                except _Stopped:
-                    break
-                with training.lock:
-                    moved = training.orchestrator.report(assignment, ct)
-                    training.orchestrator_scalars = training.orchestrator.scalars()
-                if moved:
-                    training.moved_boundaries.put(moved)
+        world = TrainingWorld(
+            config, actor, orchestrator=training, progress=training,
+            make_ct_actor=lambda assignment: Actor(
+                training.networks, training.learner.get_variables(), seed=seed))
+        limiter, replay = training.rate_limiter, training.replay
+        try:
+            while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
+                if not limiter.can_insert(len(replay), replay.inserted):
+                    time.sleep(0.002)  # the learner is behind samples_per_insert
+                    continue
+                world.step()
+                if training.counters["env_steps"] % PARAMETER_REFRESH_STEPS == 0:
+                    actor.update()
+        finally:
+            world.close()
     except BaseException as e:  # surfaced by the main thread
         training.errors.append(e)
         training.stop.set()
-
-
-def _train_episode(training: Training, env, actor: Actor, total_steps: int) -> int:
-    """One training episode (cut short by the step budget or a stop); 1 if it finished."""
-    timestep = env.reset()
-    actor.observe_first(timestep)
-    score = 0.0
-    # --steps is exact: the last episode stops at the step budget.
-    while (not timestep.last() and not training.stop.is_set()
-           and training.counters["env_steps"] < total_steps):
-        action = actor.select_action(timestep.observation)
-        timestep = env.step(action)
-        actor.observe(action, timestep)
-        score += timestep.reward
-        with training.lock:
-            training.counters["env_steps"] += 1
-            steps = training.counters["env_steps"]
-        if steps % 100 == 0:
-            actor.update()
-    if not timestep.last():
-        return 0
-    with training.lock:
-        training.counters["episodes"] += 1
-        training.recent_scores = (training.recent_scores + [score])[-20:]
-    return 1
-
-
-class _CountingActor:
-    """Counts a training-CT episode's steps (they are not training data) and stops early
-    when the run stops, so that Ctrl-C is not held up by three episodes."""
-
-    def __init__(self, actor: Actor, training: Training):
-        self._actor, self._training = actor, training
-
-    def observe_first(self, timestep):
-        self._actor.observe_first(timestep)
-
-    def select_action(self, observation):
-        if self._training.stop.is_set():
-            raise _Stopped
-        with self._training.lock:
-            self._training.counters["ct_steps"] += 1
-        return self._actor.select_action(observation)
-
-    def observe(self, action, next_timestep):
-        self._actor.observe(action, next_timestep)
-
-
-class _Stopped(Exception):
-    """The run stopped during a training-CT episode; the set is not reported."""
 
 
 def learn(training: Training) -> None:
     """The learner thread: wait for data, then update as fast as replay allows."""
     try:
         config = training.config
+        limiter, replay = training.rate_limiter, training.replay
         while not training.stop.is_set():
-            if len(training.replay) < config.min_replay_size:
-                time.sleep(0.05)
-                continue
-            if config.samples_per_insert > 0 and (
-                    training.learner.steps * config.batch_size
-                    > config.samples_per_insert * training.replay.inserted):
-                time.sleep(0.01)  # rate limit: do not outrun the actor
+            if not limiter.can_sample(len(replay), replay.inserted, config.batch_size):
+                time.sleep(0.01)  # not enough data yet, or ahead of the actor
                 continue
             with training.state_lock:
                 training.learner.step()
+            limiter.sampled += config.batch_size
             if training.learner.steps % config.param_sync_period == 0:
                 training.learner.publish()
     except BaseException as e:
@@ -287,29 +261,9 @@ def resolve_config(args) -> MPOConfig:
     return config
 
 
-class ScalarLog:
-    """Log rows as JSONL (flushed per row, so a crash loses nothing written) and as
-    TensorBoard scalars, both under the logdir."""
-
-    def __init__(self, logdir: str):
-        from tensorboardX import SummaryWriter
-        self._writer = SummaryWriter(logdir)
-        self._file = open(os.path.join(logdir, "log.jsonl"), "a")
-
-    def write(self, row: dict) -> None:
-        self._file.write(json.dumps(row) + "\n")
-        self._file.flush()
-        for key, value in row.items():
-            if key != "env_steps" and isinstance(value, (int, float)) and np.isfinite(value):
-                self._writer.add_scalar(key, value, row["env_steps"])
-
-    def close(self) -> None:
-        self._writer.close()
-        self._file.close()
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
+    apply_xla_flags()  # before the first JAX computation of this process
     _stop_on_sigterm()
     config = resolve_config(args)
     if args.distributed == "ray":
@@ -337,6 +291,7 @@ def main(argv=None) -> int:
             metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
             scores = training.recent_scores
             score = float(np.mean(scores)) if scores else float("nan")
+            seen = training.recent_coplayer_in_lidar
             orchestrator = training.orchestrator_scalars
             moved = []
             while not training.moved_boundaries.empty():
@@ -350,6 +305,7 @@ def main(argv=None) -> int:
                 last_log = now
                 row = {"env_steps": steps, "learner_steps": training.learner.steps,
                        "episodes": training.counters["episodes"], "score": score,
+                       "acting_coplayer_in_lidar": float(np.mean(seen)) if seen else float("nan"),
                        "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
                        **metrics, **orchestrator}
                 if moved:

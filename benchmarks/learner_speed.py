@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # as run.py
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # process_settings.XLA_FLAGS
 
 import argparse
 import statistics
@@ -54,7 +54,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from agent_mpo.actor import Actor, limit_blas_threads
+from agent_mpo.actor import Actor
+from agent_mpo.process_settings import limit_blas_threads
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
 from agent_mpo.networks import Networks, _lstm_weights, lstm_unroll

@@ -138,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from agent_mpo.process_settings import limit_blas_threads
+    limit_blas_threads()  # agents act one observation at a time (this process only)
     if args.command is None:
         parser.print_help(sys.stderr)
         parser.exit(2, "\npython -m eval: error: name a command: report or one of "

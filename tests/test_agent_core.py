@@ -781,9 +781,13 @@ def _plain_loss(networks):
         else:
             attention = jnp.zeros(())
         total = policy_loss + critic_loss + config.attention_weight * attention
+        from agent_mpo.learner import learning_signal
+        signal = learning_signal(flat(online_mean), samples.reshape((n, -1, ACTION_DIM)),
+                                 sampled_q.reshape((n, -1)), q_online[:-1], targets,
+                                 jnp.ones(targets.shape), batch["lidar"])
         return total, {"critic_loss": critic_loss, "policy_loss": policy_loss,
                        "attention_loss": attention, "q_mean": q_online.mean(),
-                       "target_mean": targets.mean(), **stats}
+                       "target_mean": targets.mean(), **stats, **signal}
 
     return loss_fn
 

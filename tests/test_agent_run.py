@@ -88,7 +88,7 @@ def trained(tmp_path_factory):
     """One short training run of the smoke preset; (logdir, its log rows, checkpoint)."""
     logdir = tmp_path_factory.mktemp("medal_smoke")
     start = time.time()
-    rc = run.main(["--preset", "smoke", "--steps", "1500", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", "--steps", "3000", "--logdir", str(logdir),
                    "--log-every", "0.5", "--seed", "3"])
     assert rc == 0
     return logdir, read_rows(logdir), final_checkpoint(logdir), time.time() - start
@@ -119,9 +119,9 @@ def test_training_run_writes_logs_events_and_a_checkpoint(trained):
     for row in rows:
         assert {"env_steps", "learner_steps", "episodes", "score", "steps_per_second"} <= set(row)
     steps = [row["env_steps"] for row in rows]
-    assert steps == sorted(steps) and 0 < steps[-1] <= 1500
-    assert counters["env_steps"] == 1500  # --steps is exact
-    assert counters["episodes"] == 15     # the smoke task's episodes are 100 steps long
+    assert steps == sorted(steps) and 0 < steps[-1] <= 3000
+    assert counters["env_steps"] == 3000  # --steps is exact
+    assert counters["episodes"] == 30     # the smoke task's episodes are 100 steps long
     # The learner ran: losses were logged and are finite.
     learned = [row for row in rows if METRIC_KEYS <= set(row)]
     assert learned, "the learner never reported: raise --steps"
@@ -139,7 +139,7 @@ def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
     logdir, rows, (_, state, _, counters), _ = trained
     first_learner_steps = int(state.steps)
     capsys.readouterr()
-    rc = run.main(["--preset", "smoke", "--steps", "2500", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", "--steps", "4500", "--logdir", str(logdir),
                    "--log-every", "0.5", "--seed", "3"])
     assert rc == 0
     assert "resuming from" in capsys.readouterr().out
@@ -150,13 +150,13 @@ def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
     assert all(row["learner_steps"] >= first_learner_steps for row in new_rows)
     assert all(row["episodes"] >= counters["episodes"] for row in new_rows)
     _, state2, _, counters2 = final_checkpoint(logdir)
-    assert counters2["env_steps"] == 2500 and counters2["episodes"] == 25
+    assert counters2["env_steps"] == 4500 and counters2["episodes"] == 45
     assert int(state2.steps) > first_learner_steps
     # Running again to an already reached budget does no more steps.
-    rc = run.main(["--preset", "smoke", "--steps", "2000", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", "--steps", "4000", "--logdir", str(logdir),
                    "--log-every", "0.5"])
     assert rc == 0
-    assert final_checkpoint(logdir)[3]["env_steps"] == 2500
+    assert final_checkpoint(logdir)[3]["env_steps"] == 4500
 
 
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
@@ -288,9 +288,9 @@ def test_held_out_ct_measures_the_run_on_its_own_setting_in_both_modes(trained, 
 def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):
     logdir, rows, (_, _, config, counters), _ = trained
     saved = counters["orchestrator"]
-    # 15 training episodes at 2 per set: 7 sets finished (each followed by 3 CT episodes).
-    assert saved["mode"] is None and saved["reported"] == 7 and saved["issued"] >= 7
-    assert counters["ct_steps"] == 7 * 3 * 100
+    # 30 training episodes at 2 per set: 15 sets finished (each followed by 3 CT episodes).
+    assert saved["mode"] is None and saved["reported"] == 15 and saved["issued"] >= 15
+    assert counters["ct_steps"] == 15 * 3 * 100
     assert any("task_sets" in row for row in rows)
 
 

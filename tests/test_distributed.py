@@ -30,7 +30,7 @@ psutil = pytest.importorskip("psutil")  # which processes listen where
 import jax
 from jax_cache import compilation_cache_dir
 
-from agent_mpo import checkpoint, distributed, run  # run sets XLA_FLAGS
+from agent_mpo import checkpoint, distributed, run
 from agent_mpo.adr import Orchestrator
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state

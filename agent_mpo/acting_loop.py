@@ -1,0 +1,139 @@
+"""The one acting loop of training, for every launcher (Acme's environment loop shape).
+
+A `TrainingWorld` is one simulated world in training: it asks the orchestrator for a
+parameter set, builds that task, plays the set's episodes with the training actor (whose
+adder writes replay), then plays the three training-CT episodes with the current policy
+and reports their CT, and asks for the next set. `step()` advances it by one training
+environment step, doing whichever of those comes next, so a launcher decides only how
+many steps to take and when to stop:
+
+  embedded (agent_mpo/run.py): one world in the actor thread, until --steps;
+  Ray (agent_mpo/distributed.py): each EnvWorker steps its worlds in turn, in chunks.
+
+What a launcher keeps for itself goes through two small interfaces: `Orchestrator`
+(next_assignment, report: a local agent_mpo.adr.Orchestrator or a Ray actor's proxy) and
+`Progress` (counts steps, episodes and training-CT steps; says when to stop). Whatever
+changes in acting (action repeat, batched worlds) changes here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from agent_mpo.adr import Assignment, training_ct
+from agent_mpo.config import MPOConfig
+
+
+class Orchestrator(Protocol):
+    def next_assignment(self) -> Assignment: ...
+
+    def report(self, assignment: Assignment, ct: float | None) -> dict: ...
+
+
+class Progress(Protocol):
+    def stop_requested(self) -> bool:
+        """True once the run is stopping: a training-CT set in progress is abandoned."""
+
+    def count_step(self) -> None:
+        """One training environment step was taken."""
+
+    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
+        """A training episode ended with `score`; the share of its steps with a co-player
+        in the LIDAR."""
+
+    def count_ct_step(self) -> None:
+        """One training-CT step was taken (not training data)."""
+
+
+class Stopped(Exception):
+    """The run stopped during a training-CT episode; the set is not reported."""
+
+
+def coplayer_in_lidar(observation) -> bool:
+    """Whether some LIDAR ray's first hit is a co-player (channel 3 of the one-hot)."""
+    return bool(np.max(observation["lidar"][..., 3]) > 0.5)
+
+
+class TrainingWorld:
+    """One world of training: episodes of each parameter set, then its training CT."""
+
+    def __init__(self, config: MPOConfig, actor, orchestrator: Orchestrator,
+                 progress: Progress, make_ct_actor: Callable[[Assignment], Any]):
+        """`actor` acts in training (its adder writes replay); `make_ct_actor(assignment)`
+        gives the actor of one of that set's training-CT episodes (the current policy)."""
+        self._config = config
+        self._actor = actor
+        self._orchestrator = orchestrator
+        self._progress = progress
+        self._make_ct_actor = make_ct_actor
+        self._assignment: Assignment | None = None
+        self._env = None
+        self._timestep = None
+        self._completed = 0
+        self._score = 0.0
+        self._seen = 0
+        self._steps_in_episode = 0
+
+    def step(self) -> None:
+        """One training step; the episode, the task or the training CT as they come."""
+        from goalcycle_suite import suite
+        if self._env is None:
+            self._assignment = self._orchestrator.next_assignment()
+            self._env = suite.load("goalcycle", self._config.task, task_kwargs={
+                "random": self._assignment.world_seed, **self._assignment.task_kwargs})
+            self._completed, self._timestep = 0, None
+        if self._timestep is None or self._timestep.last():
+            self._timestep = self._env.reset()
+            self._actor.observe_first(self._timestep)
+            self._score, self._seen, self._steps_in_episode = 0.0, 0, 0
+        action = self._actor.select_action(self._timestep.observation)
+        self._timestep = self._env.step(action)
+        self._actor.observe(action, self._timestep)
+        self._score += float(self._timestep.reward)
+        self._seen += coplayer_in_lidar(self._timestep.observation)
+        self._steps_in_episode += 1
+        self._progress.count_step()
+        if self._timestep.last():
+            self._progress.count_episode(self._score, self._seen / self._steps_in_episode)
+            self._completed += 1
+            if self._completed == self._assignment.episodes:
+                self._finish_set()
+
+    def _finish_set(self) -> None:
+        """Closes the set's world, measures its training CT and reports it."""
+        assignment = self._assignment
+        self.close()
+        make_actor = lambda env: _CountingActor(self._make_ct_actor(assignment), self._progress)
+        try:
+            ct = training_ct(make_actor, self._config, assignment)
+        except Stopped:
+            return
+        self._orchestrator.report(assignment, ct)
+
+    def close(self) -> None:
+        """Closes the current world (a new set starts at the next step)."""
+        if self._env is not None:
+            self._env.close()
+        self._env, self._assignment, self._timestep = None, None, None
+
+
+class _CountingActor:
+    """A training-CT actor: counts its steps and stops when the run stops, so that a
+    stop is not held up by three episodes."""
+
+    def __init__(self, actor, progress: Progress):
+        self._actor, self._progress = actor, progress
+
+    def observe_first(self, timestep):
+        self._actor.observe_first(timestep)
+
+    def select_action(self, observation):
+        if self._progress.stop_requested():
+            raise Stopped
+        self._progress.count_ct_step()
+        return self._actor.select_action(observation)
+
+    def observe(self, action, next_timestep):
+        self._actor.observe(action, next_timestep)
