@@ -1,6 +1,9 @@
 """Training curves from a run's log.jsonl: `python -m agent_mpo.plots LOGDIR [OUT.png]`.
 
-`plot_training` draws the score, the training CT and the losses; `plot_adr_ranges` (written
+`plot_training` draws the score, the training CT and the losses; `plot_diagnostics`
+(diagnostics.png) whether the learning signal is alive: the share of saturated states per
+action dimension, the Q spread over policy samples against the TD error, how often a
+co-player is in the LIDAR, and the gradient norm of each loss; `plot_adr_ranges` (written
 as adr_ranges.png beside training.png for an ADR run) the randomisation ranges over
 training, one panel per parameter, as in the paper's Figure "Expansion of parameter
 randomisation ranges over time".
@@ -38,6 +41,50 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     out_png = out_png or os.path.join(logdir, "training.png")
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+DIAGNOSTIC_PANELS = (
+    ("saturated states (|tanh(mean)| > 0.99)",
+     ("saturation/forward", "saturation/strafe", "saturation/turn", "saturation/look",
+      "saturation/jump"), False),
+    ("Q spread over samples vs TD error", ("q_spread", "td_error"), True),
+    ("co-player in the LIDAR (share of steps)",
+     ("coplayer_in_lidar", "acting_coplayer_in_lidar"), False),
+    ("gradient norm per loss",
+     ("grad_norm/policy", "grad_norm/critic", "grad_norm/attention"), True),
+    ("exploration", ("action_spread", "weights_ess_frac"), False),
+)
+
+
+def plot_diagnostics(logdir: str, out_png: str | None = None) -> str:
+    """The learning-signal diagnostics of every log row against environment steps."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_log(logdir)
+    panels = [p for p in DIAGNOSTIC_PANELS if any(k in r for r in rows for k in p[1])]
+    if not panels:
+        raise ValueError(f"{logdir}/log.jsonl records no learning-signal diagnostics")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (title, keys, log_scale) in zip(axes[0], panels):
+        for key in keys:
+            kept = [r for r in rows if key in r]
+            if kept:
+                ax.plot([r["env_steps"] for r in kept], [r[key] for r in kept],
+                        label=key.split("/")[-1], lw=1)
+        if log_scale:
+            ax.set_yscale("log")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("environment steps", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out_png = out_png or os.path.join(logdir, "diagnostics.png")
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
     return out_png
@@ -91,5 +138,8 @@ if __name__ == "__main__":
     if len(sys.argv) not in (2, 3):
         raise SystemExit("usage: python -m agent_mpo.plots LOGDIR [OUT.png]")
     print(plot_training(*sys.argv[1:]))
+    rows = read_log(sys.argv[1])
+    if any(key in row for row in rows for panel in DIAGNOSTIC_PANELS for key in panel[1]):
+        print(plot_diagnostics(sys.argv[1]))
     if adr_parameters(read_log(sys.argv[1])):
         print(plot_adr_ranges(sys.argv[1]))

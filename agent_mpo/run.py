@@ -251,12 +251,18 @@ def resolve_config(args) -> MPOConfig:
     config = get_config(args.preset, args.ablation)
     if args.task:
         config = config.replace(task=args.task)
-    saved = checkpoint.latest_config(args.logdir)
+    return prepare_logdir(config, args.logdir)
+
+
+def prepare_logdir(config: MPOConfig, logdir: str) -> MPOConfig:
+    """Writes `config` to logdir/config.json, or the configuration of the run the logdir
+    already holds (which is then resumed as saved); returns the one to train with."""
+    saved = checkpoint.latest_config(logdir)
     if saved is not None and saved.replace(task=config.task) != config.replace(task=config.task):
-        print(f"note: {args.logdir} holds a run with another configuration; resuming it as saved")
+        print(f"note: {logdir} holds a run with another configuration; resuming it as saved")
         config = saved
-    os.makedirs(args.logdir, exist_ok=True)
-    with open(os.path.join(args.logdir, "config.json"), "w") as f:
+    os.makedirs(logdir, exist_ok=True)
+    with open(os.path.join(logdir, "config.json"), "w") as f:
         json.dump(config.to_json(), f, indent=2)
     return config
 
@@ -271,23 +277,36 @@ def main(argv=None) -> int:
         return train_distributed(args, config)
 
     limit_blas_threads()
-    training = Training(config, args.logdir, args.seed)
-    log = ScalarLog(args.logdir)
-    threads = [threading.Thread(target=act, args=(training, args.seed, args.steps),
+    return train_embedded(config, args.logdir, args.steps, seed=args.seed,
+                          log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+
+
+def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
+                   log_every: float = 10.0, checkpoint_every: float = 300.0) -> int:
+    """The embedded run: actor and learner threads until `steps` environment steps in
+    all (resuming from logdir's newest good checkpoint), logging and checkpointing from
+    this thread. `config` is the one prepare_logdir returned for logdir."""
+    training = Training(config, logdir, seed)
+    log = ScalarLog(logdir)
+    threads = [threading.Thread(target=act, args=(training, seed, steps),
                                 name="actor", daemon=True),
                threading.Thread(target=learn, args=(training,), name="learner", daemon=True)]
     for thread in threads:
         thread.start()
 
     start_steps, start_time = training.counters["env_steps"], time.time()
+    wall_before = training.counters.get("wall_seconds", 0.0)  # earlier sessions' training time
     last_log = last_checkpoint = time.time()
-    bar = tqdm.tqdm(total=args.steps, initial=start_steps, unit="step", dynamic_ncols=True)
+    bar = tqdm.tqdm(total=steps, initial=start_steps, unit="step", dynamic_ncols=True)
     try:
-        # The actor thread ends at the step budget, after the last finished set's CT.
-        while not training.stop.is_set() and threads[0].is_alive():
+        # The actor thread ends at the step budget, after the last finished set's CT; the
+        # pass that sees it ended writes the last row.
+        finished = False
+        while not finished:
             time.sleep(0.5)
-            steps = training.counters["env_steps"]
-            bar.update(steps - bar.n)
+            finished = training.stop.is_set() or not threads[0].is_alive()
+            done = training.counters["env_steps"]
+            bar.update(done - bar.n)
             metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
             scores = training.recent_scores
             score = float(np.mean(scores)) if scores else float("nan")
@@ -301,17 +320,20 @@ def main(argv=None) -> int:
                             critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
                             policy=f"{metrics.get('policy_loss', float('nan')):.3f}")
             now = time.time()
-            if now - last_log >= args.log_every or moved:
+            with training.lock:
+                training.counters["wall_seconds"] = wall_before + now - start_time
+            if now - last_log >= log_every or moved or finished:
                 last_log = now
-                row = {"env_steps": steps, "learner_steps": training.learner.steps,
+                row = {"env_steps": done, "learner_steps": training.learner.steps,
                        "episodes": training.counters["episodes"], "score": score,
                        "acting_coplayer_in_lidar": float(np.mean(seen)) if seen else float("nan"),
-                       "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
+                       "steps_per_second": (done - start_steps) / max(now - start_time, 1e-9),
+                       "wall_seconds": training.counters["wall_seconds"],
                        **metrics, **orchestrator}
                 if moved:
                     row["adr_moved"] = moved
                 log.write(row)
-            if now - last_checkpoint >= args.checkpoint_every:
+            if now - last_checkpoint >= checkpoint_every:
                 last_checkpoint = now
                 training.save()
     except KeyboardInterrupt:

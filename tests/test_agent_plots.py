@@ -14,3 +14,20 @@ def test_plot_training_writes_a_png(tmp_path):
     with open(out, "rb") as f:
         data = f.read()
     assert data.startswith(b"\x89PNG") and len(data) > 10_000
+
+
+def test_plot_diagnostics_draws_the_learning_signal_and_refuses_a_log_without_it(tmp_path):
+    import pytest
+    rows = [{"env_steps": 100 * i, "saturation/forward": 0.01 * i, "saturation/jump": 0.0,
+             "q_spread": 0.05, "td_error": 0.1 + i / 100, "coplayer_in_lidar": 0.3,
+             "grad_norm/policy": 2.0, "grad_norm/critic": 0.5, "grad_norm/attention": 9.0}
+            for i in range(5)]
+    (tmp_path / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = plots.plot_diagnostics(str(tmp_path))
+    with open(out, "rb") as f:
+        assert f.read().startswith(b"\x89PNG")
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "log.jsonl").write_text(json.dumps({"env_steps": 0, "score": 1.0}) + "\n")
+    with pytest.raises(ValueError, match="no learning-signal diagnostics"):
+        plots.plot_diagnostics(str(bare))
