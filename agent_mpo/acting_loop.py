@@ -56,14 +56,25 @@ def coplayer_in_lidar(observation) -> bool:
     return bool(np.max(observation["lidar"][..., 3]) > 0.5)
 
 
+def load_training_env(config: MPOConfig, assignment: Assignment):
+    """The suite's task for one parameter set."""
+    from goalcycle_suite import suite
+    return suite.load("goalcycle", config.task, task_kwargs={
+        "random": assignment.world_seed, **assignment.task_kwargs})
+
+
 class TrainingWorld:
     """One world of training: episodes of each parameter set, then its training CT."""
 
     def __init__(self, config: MPOConfig, actor, orchestrator: Orchestrator,
-                 progress: Progress, make_ct_actor: Callable[[Assignment], Any]):
+                 progress: Progress, make_ct_actor: Callable[[Assignment], Any],
+                 make_env: Callable[[MPOConfig, Assignment], Any] | None = None):
         """`actor` acts in training (its adder writes replay); `make_ct_actor(assignment)`
-        gives the actor of one of that set's training-CT episodes (the current policy)."""
+        gives the actor of one of that set's training-CT episodes (the current policy);
+        `make_env(config, assignment)` builds a set's training world (default: the
+        suite's task; a diagnostic may wrap it, e.g. benchmarks/upper_bound.py)."""
         self._config = config
+        self._make_env = make_env or load_training_env
         self._actor = actor
         self._orchestrator = orchestrator
         self._progress = progress
@@ -78,11 +89,9 @@ class TrainingWorld:
 
     def step(self) -> None:
         """One training step; the episode, the task or the training CT as they come."""
-        from goalcycle_suite import suite
         if self._env is None:
             self._assignment = self._orchestrator.next_assignment()
-            self._env = suite.load("goalcycle", self._config.task, task_kwargs={
-                "random": self._assignment.world_seed, **self._assignment.task_kwargs})
+            self._env = self._make_env(self._config, self._assignment)
             self._completed, self._timestep = 0, None
         if self._timestep is None or self._timestep.last():
             self._timestep = self._env.reset()

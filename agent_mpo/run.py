@@ -177,7 +177,7 @@ class Training:
 PARAMETER_REFRESH_STEPS = 100  # the actor's steps between taking the learner's newest
 
 
-def act(training: Training, seed: int, total_steps: int) -> None:
+def act(training: Training, seed: int, total_steps: int, make_env=None) -> None:
     """The actor thread: the acting loop in one world until --steps (the last episode
     stops at the step budget), taking the learner's parameters every 100 steps and
     waiting while the learner is behind config.samples_per_insert."""
@@ -189,7 +189,8 @@ def act(training: Training, seed: int, total_steps: int) -> None:
         world = TrainingWorld(
             config, actor, orchestrator=training, progress=training,
             make_ct_actor=lambda assignment: Actor(
-                training.networks, training.learner.get_variables(), seed=seed))
+                training.networks, training.learner.get_variables(), seed=seed),
+            make_env=make_env)
         limiter, replay = training.rate_limiter, training.replay
         try:
             while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
@@ -282,13 +283,15 @@ def main(argv=None) -> int:
 
 
 def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
-                   log_every: float = 10.0, checkpoint_every: float = 300.0) -> int:
+                   log_every: float = 10.0, checkpoint_every: float = 300.0,
+                   make_env=None) -> int:
     """The embedded run: actor and learner threads until `steps` environment steps in
     all (resuming from logdir's newest good checkpoint), logging and checkpointing from
-    this thread. `config` is the one prepare_logdir returned for logdir."""
+    this thread. `config` is the one prepare_logdir returned for logdir; `make_env`
+    optionally replaces the training worlds (agent_mpo.acting_loop.TrainingWorld)."""
     training = Training(config, logdir, seed)
     log = ScalarLog(logdir)
-    threads = [threading.Thread(target=act, args=(training, seed, steps),
+    threads = [threading.Thread(target=act, args=(training, seed, steps, make_env),
                                 name="actor", daemon=True),
                threading.Thread(target=learn, args=(training,), name="learner", daemon=True)]
     for thread in threads:

@@ -1,0 +1,110 @@
+"""An upper bound before the long run: the same agent with privileged help.
+
+    python benchmarks/upper_bound.py [--steps 1000000] [--logdir runs/upper_bound]
+
+Trains the `cpu` preset in the shipped run's setting (four_goals at 16 m, the bot,
+probabilistic dropout) with one change: a dense, potential-based shaping term towards the
+expert is added to the training reward, F = SHAPING * (gamma * phi(s') - phi(s)) with
+phi = -(distance to the co-player) while it is visible (the AVATAR reading, which the
+agent never sees as an input). Potential-based shaping leaves the optimal policy of the
+game unchanged (Ng et al. 1999), so it adds no new goal, only credit: if this run learns
+to follow and the real one does not, the learning machinery works and perception or
+credit assignment over sparse goal rewards is the gap; if this one fails too, the
+machinery is at fault.
+
+Kept out of every preset and of the evaluation report. Its log's `score` is the shaped
+return; the figures that count come from held-out worlds without shaping: A_full / E (the
+agent beside the expert over the expert) and CT, printed at the end and written to
+LOGDIR/upper_bound.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import dm_env
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+SHAPING = 0.3  # reward per metre closed on the expert
+
+
+class ShapedTowardsExpert(dm_env.Environment):
+    """A training world whose reward also pays for closing in on the visible co-player."""
+
+    def __init__(self, env, gamma: float, scale: float = SHAPING):
+        self._env, self._gamma, self._scale = env, gamma, scale
+        self._potential = None
+
+    def _phi(self, observation):
+        if float(observation["avatar_visible"]) < 0.5:
+            return None
+        return -float(np.linalg.norm(observation["avatar"]))
+
+    def reset(self):
+        timestep = self._env.reset()
+        self._potential = self._phi(timestep.observation)
+        return timestep
+
+    def step(self, action):
+        timestep = self._env.step(action)
+        potential = self._phi(timestep.observation)
+        bonus = 0.0
+        if potential is not None and self._potential is not None:
+            bonus = self._scale * (self._gamma * potential - self._potential)
+        self._potential = potential
+        return timestep._replace(reward=float(timestep.reward or 0.0) + bonus)
+
+    def observation_spec(self):
+        return self._env.observation_spec()
+
+    def action_spec(self):
+        return self._env.action_spec()
+
+    def close(self):
+        self._env.close()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--logdir", default="runs/upper_bound")
+    parser.add_argument("--eval-seeds", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-only", action="store_true")
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.eval_seeds < 1:
+        parser.error(f"--steps={args.steps} and --eval-seeds={args.eval_seeds} must be >= 1")
+    from agent_mpo import held_out_ct, plots, run
+    from agent_mpo.acting_loop import load_training_env
+    from agent_mpo.config import get_config
+    from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
+    apply_xla_flags()
+    limit_blas_threads()
+    config = run.prepare_logdir(get_config("cpu"), args.logdir)
+    if not args.eval_only:
+        run.train_embedded(config, args.logdir, args.steps, seed=args.seed, log_every=30.0,
+                           make_env=lambda c, a: ShapedTowardsExpert(load_training_env(c, a),
+                                                                     c.discount))
+    plots.plot_training(args.logdir)
+    plots.plot_diagnostics(args.logdir)
+    result = held_out_ct.held_out_ct(args.logdir, seeds=args.eval_seeds)
+    sampled = result["sampled_actions"]
+    rows = plots.read_log(args.logdir)
+    out = {"command": " ".join(sys.argv), "env_steps": rows[-1]["env_steps"],
+           "wall_hours": rows[-1].get("wall_seconds", float("nan")) / 3600,
+           "a_full_over_e": sampled["full"] / sampled["expert"], **result}
+    with open(os.path.join(args.logdir, "upper_bound.json"), "w") as f:
+        json.dump(out, f, indent=2)
+    print(f"upper bound (shaped towards the expert): A_full/E {out['a_full_over_e']:.2f}, "
+          f"CT {sampled['ct']:.2f} +- {sampled['ct_std']:.2f} after {out['env_steps']:,} "
+          f"steps ({out['wall_hours']:.2f} h)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
