@@ -359,3 +359,43 @@ def test_rate_limiter_keeps_samples_per_insert_within_its_buffer():
     free = RateLimiter(samples_per_insert=0.0, min_size=2, buffer=0.0)
     free.sampled = 10 ** 6
     assert free.can_sample(2, 0, 2) and free.can_insert(10 ** 6, 10 ** 6)
+
+
+def test_upper_bound_shaping_is_potential_based_and_only_while_the_expert_is_visible():
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "upper_bound.py"
+    spec = importlib.util.spec_from_file_location("upper_bound", path)
+    upper_bound = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(upper_bound)
+
+    def observation(distance, visible=1.0):
+        return {"avatar": np.array([distance, 0.0, 0.0], np.float32),
+                "avatar_visible": np.float32(visible)}
+
+    class Scripted(dm_env.Environment):
+        """Distances 5, 3, 3 (hidden), 2 and rewards 0, 1, 0."""
+        def __init__(self):
+            self.observations = [observation(5), observation(3), observation(3, 0.0),
+                                 observation(2)]
+            self.rewards, self.t = [0.0, 1.0, 0.0], 0
+
+        def reset(self):
+            self.t = 0
+            return dm_env.restart(self.observations[0])
+
+        def step(self, action):
+            self.t += 1
+            return dm_env.transition(self.rewards[self.t - 1], self.observations[self.t])
+
+        def observation_spec(self):
+            return {}
+
+        def action_spec(self):
+            return specs.BoundedArray((5,), np.float64, -1.0, 1.0)
+
+    env = upper_bound.ShapedTowardsExpert(Scripted(), gamma=0.9, scale=0.5)
+    env.reset()
+    rewards = [env.step(np.zeros(5)).reward for _ in range(3)]
+    # 0.5 * (0.9 * -3 - -5); then 1 + nothing (hidden), then nothing (seen again only now).
+    assert rewards == pytest.approx([0.5 * (0.9 * -3.0 + 5.0), 1.0, 0.0])
