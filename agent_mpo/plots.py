@@ -21,8 +21,37 @@ def read_log(logdir: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+PHASES = ("1 startup and exploration", "2 learning to follow", "3 learning to remember",
+          "4 independent of the expert")
+PHASE_COLOURS = ("tab:red", "tab:blue", "gold", "tab:purple")
+
+
+def training_phases(rows: list[dict], follow: float = 0.5, remember: float = 0.85
+                    ) -> list[tuple[int, int, int]]:
+    """The paper's four phases of training without ADR (its Figure "Training cultural
+    transmission metric and agent score"), read off the training CT: phase 2 from the
+    first row whose training CT reaches `follow`, phase 3 from the first that reaches
+    `remember`, phase 4 from the first after that back below `follow`. Returns
+    (phase, first step, last step) for the phases that appear, in order."""
+    steps = [r["env_steps"] for r in rows]
+    if not steps:
+        return []
+    ct = [r.get("training_ct", float("nan")) for r in rows]
+    phase, starts = 1, [(1, steps[0])]
+    for step, value in zip(steps, ct):
+        if value != value:  # no training CT yet
+            continue
+        if (phase == 1 and value >= follow) or (phase == 2 and value >= remember) or (
+                phase == 3 and value < follow):
+            phase += 1
+            starts.append((phase, step))
+    return [(p, start, starts[i + 1][1] if i + 1 < len(starts) else steps[-1])
+            for i, (p, start) in enumerate(starts)]
+
+
 def plot_training(logdir: str, out_png: str | None = None) -> str:
-    """Score (mean of the last 20 episodes) and the main losses against environment steps."""
+    """Score (mean of the last 20 episodes) and the main losses against environment steps,
+    the panels shaded by the paper's training phases that appear (`training_phases`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -34,11 +63,16 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
     if any("training_ct" in r for r in rows):
         panels.insert(1, ("training_ct", "training CT (last 5 sets)"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
+    phases = training_phases(rows)
     for ax, (key, title) in zip(axes, panels):
-        ax.plot(steps, [r.get(key, float("nan")) for r in rows], color="tab:blue")
+        for phase, start, end in phases:
+            ax.axvspan(start, end, color=PHASE_COLOURS[phase - 1], alpha=0.12, lw=0,
+                       label=f"phase {PHASES[phase - 1]}")
+        ax.plot(steps, [r.get(key, float("nan")) for r in rows], color="black", lw=1)
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     out_png = out_png or os.path.join(logdir, "training.png")
     fig.savefig(out_png, dpi=100)

@@ -31,3 +31,10 @@ def test_plot_diagnostics_draws_the_learning_signal_and_refuses_a_log_without_it
     (bare / "log.jsonl").write_text(json.dumps({"env_steps": 0, "score": 1.0}) + "\n")
     with pytest.raises(ValueError, match="no learning-signal diagnostics"):
         plots.plot_diagnostics(str(bare))
+
+
+def test_training_phases_follow_the_training_ct():
+    ct = [float("nan"), 0.1, 0.3, 0.6, 0.7, 0.9, 0.95, 0.4, 0.2]
+    rows = [{"env_steps": 10 * i, "training_ct": v} for i, v in enumerate(ct)]
+    assert plots.training_phases(rows) == [(1, 0, 30), (2, 30, 50), (3, 50, 70), (4, 70, 80)]
+    assert plots.training_phases(rows[:3]) == [(1, 0, 20)]   # only startup so far
