@@ -3,14 +3,16 @@
 The embedded mode's pieces as Ray actors (the paper's "Training framework": Inferrers,
 a replay buffer, a Learner and the Orchestrator):
 
-  EnvWorker x K    (1 CPU each) steps --envs-per-actor environments round-robin, acting
+  EnvWorker x K    (1 CPU each) steps --envs-per-actor worlds in turn (the one acting
+                   loop, agent_mpo.acting_loop.TrainingWorld), acting
                    on CPU with parameters fetched from the learner every
                    PARAMETER_REFRESH_STEPS steps (only when a newer set was published);
                    cuts the experience into sequences (SequenceAdder) and ships them to
                    replay in one batch per chunk; after each parameter set's episodes,
                    runs the three training-CT episodes and reports them to the orchestrator.
-  ReplayActor      (0 CPUs) a SequenceReplay, with the learner's rate limits (minimum
-                   size, samples per insert).
+  ReplayActor      (0 CPUs) a SequenceReplay, with the learner's side of the rate limit
+                   (minimum size, samples per insert: replay.RateLimiter); workers are
+                   not held back, unlike the embedded actor.
   LearnerActor     (1 CPU; 1 GPU where the cluster has one) a Learner stepping in its own
                    thread; it keeps PREFETCH_BATCHES sample requests in flight so that it
                    does not wait on round trips to replay, and publishes its parameters
@@ -424,13 +426,18 @@ class _RemoteOrchestrator:
         return ray.get(self._handle.report.remote(assignment, ct))
 
 
-class _ChunkProgress:
-    """The acting loop's Progress for one run() chunk: its counts go back to the driver."""
+class _WorkerProgress:
+    """The acting loop's Progress in a worker: the counts of the run() chunk in progress,
+    which go back to the driver (a world outlives its chunks)."""
 
     def __init__(self, stop: threading.Event):
         self._stop = stop
+        self.new_chunk()
+
+    def new_chunk(self) -> dict[str, Any]:
         self.out = {"steps": 0, "episodes": 0, "scores": [], "coplayer_in_lidar": [],
                     "ct_steps": 0}
+        return self.out
 
     def stop_requested(self) -> bool:
         return self._stop.is_set()
@@ -445,25 +452,6 @@ class _ChunkProgress:
 
     def count_ct_step(self) -> None:
         self.out["ct_steps"] += 1
-
-
-class _ProgressSwitch:
-    """What a world reports to: the chunk being run (a world outlives its chunks)."""
-
-    def __init__(self, stop: threading.Event):
-        self.chunk = _ChunkProgress(stop)
-
-    def stop_requested(self) -> bool:
-        return self.chunk.stop_requested()
-
-    def count_step(self) -> None:
-        self.chunk.count_step()
-
-    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
-        self.chunk.count_episode(score, coplayer_in_lidar)
-
-    def count_ct_step(self) -> None:
-        self.chunk.count_ct_step()
 
 
 class EnvWorker:
@@ -489,7 +477,7 @@ class EnvWorker:
         self._version, self._params = version, ray.get(ref)
         self._variables_request = None
         self._outbox = _Outbox(config.sequence_length)
-        self._progress = _ProgressSwitch(self._stop)
+        self._progress = _WorkerProgress(self._stop)
         remote_orchestrator = _RemoteOrchestrator(orchestrator)
         self._actors, self._worlds = [], []
         for slot in range(envs):
@@ -535,9 +523,9 @@ class EnvWorker:
         CT of every parameter set finished on the way; ships the sequences before
         returning, so that the steps counted match the data in replay."""
         import ray
-        self._progress.chunk = chunk = _ChunkProgress(self._stop)
+        out = self._progress.new_chunk()
         try:
-            while chunk.out["steps"] < steps and not self._stop.is_set():
+            while out["steps"] < steps and not self._stop.is_set():
                 world = self._worlds[self._next_world]
                 self._next_world = (self._next_world + 1) % len(self._worlds)
                 world.step()
@@ -548,7 +536,7 @@ class EnvWorker:
             shipment = self._outbox.drain()
             if shipment is not None:
                 ray.get(self._replay.insert.remote(*shipment))
-        return chunk.out
+        return out
 
 
 def _remote_classes():
