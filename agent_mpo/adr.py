@@ -28,10 +28,9 @@ import numpy as np
 
 from agent_mpo.config import MPOConfig
 from goalcycle_suite import curriculum
-
-# Training worlds are drawn from [0, WORLD_SEED_LIMIT): below the evaluation seeds
-# (eval/ starts at 9e8) and the probe range (goalcycle_suite.probes, from 1e9).
-WORLD_SEED_LIMIT = 800_000_000
+# Training worlds are drawn from [0, WORLD_SEED_LIMIT): below the held-out evaluation
+# seeds and the probe range (every range: goalcycle_suite.seeds).
+from goalcycle_suite.seeds import TRAINING_SEED_LIMIT as WORLD_SEED_LIMIT
 
 
 @dataclasses.dataclass(frozen=True)

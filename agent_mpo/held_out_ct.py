@@ -20,7 +20,7 @@ import json
 import os
 import sys
 
-FIRST_HELD_OUT_SEED = 900_000_000
+from goalcycle_suite.seeds import HELD_OUT_SEED_MIN as FIRST_HELD_OUT_SEED
 
 
 def _newest_readable(directory: str) -> str:

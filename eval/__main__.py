@@ -11,10 +11,10 @@ import argparse
 import os
 import sys
 
-from eval.common import EVAL_SEED_BASE, REFERENCE_POLICIES, TRIAL_STEPS, Settings
+from eval.common import REFERENCE_POLICIES, TRIAL_STEPS, Settings
 from eval.parallel import default_workers
 from eval.report import SECTIONS, SECTION_MODULES, build_report, load_section
-from goalcycle_suite.probes import PROBE_SEED_MIN
+from goalcycle_suite.seeds import HELD_OUT_SEED_MIN, PROBE_SEED_MIN
 
 SEED_ROOM = 1_000_000          # seeds the sections may draw above --seed-base
 MAX_SEED_BASE = PROBE_SEED_MIN - SEED_ROOM
@@ -94,8 +94,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated reference policies to evaluate beside the policy "
                              f"and compare in every table ({', '.join(REFERENCE_POLICIES)})")
     parser.add_argument("--seed-base", metavar="N", type=_integer("--seed-base", 0, MAX_SEED_BASE),
-                        default=EVAL_SEED_BASE,
-                        help=f"first held-out world seed (default {EVAL_SEED_BASE}); the "
+                        default=HELD_OUT_SEED_MIN,
+                        help=f"first held-out world seed (default {HELD_OUT_SEED_MIN}); the "
                              f"sections draw up to {SEED_ROOM:,} seeds above it, all below the "
                              f"probes' reserved range ({PROBE_SEED_MIN:,} on)")
     parser.add_argument("--trial-steps", metavar="N", type=_integer("--trial-steps", 1, TRIAL_STEPS),

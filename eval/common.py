@@ -13,10 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-# Evaluation seeds: below the probe range (goalcycle_suite.probes.PROBE_SEED_MIN = 1e9) as
-# every non-probe seed must be, and far above any seed a training run draws
-# (run.py draws `--seed + episode`), so no evaluation world is a training world.
-EVAL_SEED_BASE = 900_000_000
+from goalcycle_suite import seeds
 
 REFERENCE_POLICIES = ("random", "oracle", "follower", "remember")
 
@@ -50,7 +47,8 @@ class Settings:
 
     quick: bool = False
     workers: int = 1               # episodes run in this many processes
-    seed_base: int = EVAL_SEED_BASE
+    # Held-out worlds (goalcycle_suite.seeds): above every training world, below the probes.
+    seed_base: int = seeds.HELD_OUT_SEED_MIN
     progress: bool = True          # progress bars on stderr
     recordings_per_section: int = 2
     # The paper's trial: 900 steps; its episodes are two trials (1800 steps), the expert

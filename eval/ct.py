@@ -25,7 +25,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite import probes
+from goalcycle_suite import probes, seeds
 from goalcycle_suite.metrics import cultural_transmission
 
 from eval import plotting
@@ -184,8 +184,8 @@ def evaluate(policy: PolicySpec, settings: Settings, config: CTConfig | None = N
         recordings = _record(policy, settings, config, chosen, out_dir)
     return {"config": dataclasses.asdict(config), "episode_length": length,
             "worlds": rows, "table": aggregate(rows, config.conditions, config.sets),
-            "seeds": sorted({r["seed"] for r in rows if not probes.is_probe_seed(r["seed"])}),
-            "probe_seeds": sorted({r["seed"] for r in rows if probes.is_probe_seed(r["seed"])}),
+            "seeds": sorted({r["seed"] for r in rows if not seeds.is_probe_seed(r["seed"])}),
+            "probe_seeds": sorted({r["seed"] for r in rows if seeds.is_probe_seed(r["seed"])}),
             "recordings": recordings}
 
 
@@ -295,8 +295,8 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str) -> SectionResult:
 
 
 def _seed_text(numbers) -> str:
-    seeds = [r["seed"] for r in numbers["worlds"] if r["condition"] == "bot, held-out worlds"]
-    return ", ".join(str(s) for s in seeds) if seeds else "none"
+    held_out = [r["seed"] for r in numbers["worlds"] if r["condition"] == "bot, held-out worlds"]
+    return ", ".join(str(s) for s in held_out) if held_out else "none"
 
 
 def compare(results: Mapping[str, SectionResult], out_dir: str) -> tuple[str, list[str]]:

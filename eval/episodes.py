@@ -4,11 +4,13 @@
                                       "dropout_step": 900}, marks=(900, 1800))
     result = play(policy, spec)          # result.score(900, 1): the expert at step 900
 
-The sections step through each episode themselves (rather than `loop.play_episode`) to
-read every player's score at the `marks` (trial ends, the expert's 900th step) from the
-task's snapshot. `play` is a module-level function of picklable arguments, so
-`eval.parallel.run_jobs(play, [(policy, spec), ...], workers)` runs episodes in any
-number of processes with the same results.
+`run_episode(policy, env, observer, record=...)` is the one episode loop of every
+section: it builds the policy's actor, optionally records the episode to MCAP, and calls
+the observer's hooks (`EpisodeObserver`) so that each section reads what it needs (here
+every player's score at the `marks`, in fidelity the goal entries, in neural the
+beliefs) from the task's snapshot. `play` is a module-level function of picklable
+arguments, so `eval.parallel.run_jobs(play, [(policy, spec), ...], workers)` runs
+episodes in any number of processes with the same results.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ import dataclasses
 import os
 from typing import Any, Mapping, Sequence
 
-from goalcycle_suite import probes, suite
+from goalcycle_suite import seeds, suite
+from goalcycle_suite.snapshot import Snapshot
 
 from eval.common import PolicySpec
 from eval.policies import factory
@@ -115,50 +118,113 @@ def build_env(spec: EpisodeSpec):
     return suite.load(suite.DOMAIN, spec.task, task_kwargs=spec.kwargs)
 
 
-def play(policy: PolicySpec, spec: EpisodeSpec) -> EpisodeResult:
-    """Plays one episode of `policy` as `spec` says; the scores at its marks."""
-    env = build_env(spec)
+class EpisodeObserver:
+    """What a section reads from an episode while `run_episode` plays it (no-op hooks).
+
+    started(env, actor): the actor is built, the episode not yet reset.
+    reset(env, timestep): after the reset, in state 0.
+    acted(env, actor, step): the actor chose its action in state `step`, not yet taken.
+    stepped(env, timestep, step): after the step into state `step` (1, 2, ...).
+    """
+
+    def started(self, env, actor) -> None:
+        pass
+
+    def reset(self, env, timestep) -> None:
+        pass
+
+    def acted(self, env, actor, step: int) -> None:
+        pass
+
+    def stepped(self, env, timestep, step: int) -> None:
+        pass
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayedEpisode:
+    """The last state's snapshot, the steps played and the recording (None: not recorded)."""
+
+    snapshot: Snapshot
+    steps: int
+    recording: str | None
+
+
+def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None, *,
+                record: str | None = None, source: str = "eval",
+                metadata: Mapping[str, str] | None = None) -> PlayedEpisode:
+    """Plays one episode of `policy` in `env` (closed afterwards), calling the observer.
+
+    record: an MCAP path; the episode is recorded there (goalcycle_suite.recording) with
+    `source` and the policy's fields plus `metadata` as the recording's metadata.
+    """
+    observer = EpisodeObserver() if observer is None else observer
     recorder = None
-    if spec.record:
-        from goalcycle_suite.recording import RecordingEnvironment
-        os.makedirs(os.path.dirname(os.path.abspath(spec.record)), exist_ok=True)
-        stem = os.path.splitext(spec.record)[0]
-        recorder = RecordingEnvironment(
-            env, stem + ".part{episode}.mcap", source=f"eval: {policy.label}",
-            metadata={"policy": policy.label, "policy_kind": policy.kind,
-                      "policy_source": policy.source, "task": spec.task,
-                      "task_kwargs": repr(spec.kwargs)})
-        env = recorder
     try:
+        if record:
+            from goalcycle_suite.recording import RecordingEnvironment
+            os.makedirs(os.path.dirname(os.path.abspath(record)), exist_ok=True)
+            recorder = RecordingEnvironment(
+                env, os.path.splitext(record)[0] + ".part{episode}.mcap", source=source,
+                metadata={"policy": policy.label, "policy_kind": policy.kind,
+                          "policy_source": policy.source, **dict(metadata or {})})
+            env = recorder
         actor = factory(policy)(env)
-        length = env.task.params.episode_length
-        marks = set(spec.marks) | {length}
+        observer.started(env, actor)
         timestep = env.reset()
         actor.observe_first(timestep)
-        scores, visible_steps, last_visible, step = [], 0, 0, 0
+        observer.reset(env, timestep)
+        step = 0
         while not timestep.last():
             action = actor.select_action(timestep.observation)
+            observer.acted(env, actor, step)
             timestep = env.step(action)
             actor.observe(action, timestep)
             step += 1
-            if timestep.observation["avatar_visible"] > 0.5:
-                visible_steps += 1
-                last_visible = step
-            if step in marks:
-                snapshot = env.task.snapshot(env.physics)
-                assert snapshot.step == step, (snapshot.step, step)
-                scores.append((step, tuple(float(p.score) for p in snapshot.players)))
+            observer.stepped(env, timestep, step)
         snapshot = env.task.snapshot(env.physics)
-        crossings, num_goals = int(snapshot.crossings), len(snapshot.goal_positions)
     finally:
         env.close()
     path = None
     if recorder is not None and recorder.paths:
-        os.replace(recorder.paths[-1], spec.record)
-        path = spec.record
-    return EpisodeResult(seed=spec.seed, length=length, scores=tuple(scores),
-                         visible_steps=visible_steps, last_visible_step=last_visible,
-                         crossings=crossings, num_goals=num_goals, recording=path)
+        os.replace(recorder.paths[-1], record)
+        path = record
+    return PlayedEpisode(snapshot, step, path)
+
+
+class _ScoreReader(EpisodeObserver):
+    """Every player's score at the marks and the last step; the co-players' visibility."""
+
+    def __init__(self, marks: Sequence[int]):
+        self.marks = set(marks)
+        self.scores: list[tuple[int, tuple[float, ...]]] = []
+        self.visible_steps = self.last_visible = 0
+
+    def started(self, env, actor) -> None:
+        self.length = env.task.params.episode_length
+        self.marks.add(self.length)
+
+    def stepped(self, env, timestep, step: int) -> None:
+        if timestep.observation["avatar_visible"] > 0.5:
+            self.visible_steps += 1
+            self.last_visible = step
+        if step in self.marks:
+            snapshot = env.task.snapshot(env.physics)
+            assert snapshot.step == step, (snapshot.step, step)
+            self.scores.append((step, tuple(float(p.score) for p in snapshot.players)))
+
+
+def play(policy: PolicySpec, spec: EpisodeSpec) -> EpisodeResult:
+    """Plays one episode of `policy` as `spec` says; the scores at its marks."""
+    reader = _ScoreReader(spec.marks)
+    played = run_episode(policy, build_env(spec), reader, record=spec.record,
+                         source=f"eval: {policy.label}",
+                         metadata={"task": spec.task, "task_kwargs": repr(spec.kwargs)})
+    snapshot = played.snapshot
+    return EpisodeResult(seed=spec.seed, length=reader.length, scores=tuple(reader.scores),
+                         visible_steps=reader.visible_steps,
+                         last_visible_step=reader.last_visible,
+                         crossings=int(snapshot.crossings),
+                         num_goals=len(snapshot.goal_positions), recording=played.recording)
 
 
 def check_seed(seed: int) -> int:
@@ -167,24 +233,24 @@ def check_seed(seed: int) -> int:
     if seed < 0:
         raise ValueError(f"seed {seed}: evaluation seeds must be >= 0 (check seed_base)")
     try:
-        return probes.check_training_seed(seed)
+        return seeds.check_training_seed(seed)
     except ValueError:
         raise ValueError(f"seed {seed} lies in the probes' reserved range; seed_base must "
-                         f"leave room below {probes.PROBE_SEED_MIN}") from None
+                         f"leave room below {seeds.PROBE_SEED_MIN}") from None
 
 
 def eval_seed(seed_base: int, offset: int) -> int:
     """A held-out evaluation seed: `seed_base + offset`, checked to lie below the probes'
-    reserved range (goalcycle_suite.probes.PROBE_SEED_MIN)."""
+    reserved range (goalcycle_suite.seeds.PROBE_SEED_MIN)."""
     seed = int(seed_base) + int(offset)
     if seed < 0:
         raise ValueError(f"seed_base={seed_base}: evaluation seeds must be >= 0")
     try:
-        return probes.check_training_seed(seed)
+        return seeds.check_training_seed(seed)
     except ValueError:
         raise ValueError(f"seed_base={seed_base}: the evaluation seed {seed} lies in the probes' "
                          f"reserved range; seed_base must leave room below "
-                         f"{probes.PROBE_SEED_MIN}") from None
+                         f"{seeds.PROBE_SEED_MIN}") from None
 
 
 def record_path(out_dir: str, name: str) -> str:

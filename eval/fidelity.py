@@ -41,7 +41,7 @@ from goalcycle_suite import suite
 from goalcycle_suite.tasks import game
 
 from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import check_seed
+from eval.episodes import EpisodeObserver, check_seed, run_episode
 from eval.parallel import run_jobs
 from eval.plotting import color, pyplot, save
 
@@ -207,6 +207,26 @@ def _environment(task: str, seed: int, length: int, condition: str, direction: i
     return env, bot
 
 
+class _EntryReader(EpisodeObserver):
+    """Every player's goal entries [(step, goal)] and the expert's last visible step."""
+
+    def reset(self, env, timestep) -> None:
+        snapshot = env.task.snapshot(env.physics)
+        self.players = len(snapshot.players)
+        self.last = [p.last_goal for p in snapshot.players]
+        self.entries: list[list[tuple[int, int]]] = [[] for _ in range(self.players)]
+        self.last_visible = 0
+
+    def stepped(self, env, timestep, step: int) -> None:
+        snapshot = env.task.snapshot(env.physics)
+        for p, state in enumerate(snapshot.players):
+            if state.last_goal is not None and state.last_goal != self.last[p]:
+                self.entries[p].append((int(snapshot.step), int(state.last_goal)))
+            self.last[p] = state.last_goal
+        if self.players > 1 and snapshot.players[1].visible:
+            self.last_visible = int(snapshot.step)
+
+
 def play_episode(policy: PolicySpec, task: str, seed: int, length: int, condition: str,
                  direction: int | None = 0, record: str | None = None) -> dict[str, Any]:
     """One episode of `policy` (module level and picklable, for run_jobs).
@@ -215,52 +235,22 @@ def play_episode(policy: PolicySpec, task: str, seed: int, length: int, conditio
     or one of CONDITIONS. Returns every player's goal entries [(step, goal)], the game,
     the scores, the expert's direction and last visible step, and the recording's path.
     """
-    from eval.policies import factory
     env, bot = _environment(task, check_seed(seed), length, condition, direction)
-    recorder = None
-    if record is not None:
-        from goalcycle_suite.recording import RecordingEnvironment
-        os.makedirs(os.path.dirname(os.path.abspath(record)), exist_ok=True)
-        recorder = RecordingEnvironment(
-            env, os.path.splitext(record)[0] + ".part{episode}.mcap",
-            source=f"eval fidelity: {policy.label}",
-            metadata={"policy": policy.label, "policy_kind": policy.kind,
-                      "policy_source": policy.source, "condition": condition,
-                      "task": task, "seed": str(seed)})
-        env = recorder
-    try:
-        actor = factory(policy)(env)
-        timestep = env.reset()
-        actor.observe_first(timestep)
-        snapshot = env.task.snapshot(env.physics)
-        players = len(snapshot.players)
-        last = [p.last_goal for p in snapshot.players]
-        entries: list[list[tuple[int, int]]] = [[] for _ in range(players)]
-        last_visible = 0
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, timestep)
-            snapshot = env.task.snapshot(env.physics)
-            for p, state in enumerate(snapshot.players):
-                if state.last_goal is not None and state.last_goal != last[p]:
-                    entries[p].append((int(snapshot.step), int(state.last_goal)))
-                last[p] = state.last_goal
-            if players > 1 and snapshot.players[1].visible:
-                last_visible = int(snapshot.step)
-        result = {
-            "task": task, "seed": seed, "condition": condition, "length": length,
-            "num_goals": len(snapshot.goal_positions), "crossings": int(snapshot.crossings),
-            "orders": tuple(tuple(int(g) for g in o) for o in snapshot.orders),
-            "entries": entries, "scores": [float(p.score) for p in snapshot.players],
-            "expert_direction": None if bot is None else bot.direction,
-            "last_visible_step": last_visible if players > 1 else None,
-        }
-    finally:
-        env.close()
-    if recorder is not None and recorder.paths:
-        os.replace(recorder.paths[-1], record)
-        result["recording"] = record
+    reader = _EntryReader()
+    played = run_episode(policy, env, reader, record=record,
+                         source=f"eval fidelity: {policy.label}",
+                         metadata={"condition": condition, "task": task, "seed": str(seed)})
+    snapshot = played.snapshot
+    result = {
+        "task": task, "seed": seed, "condition": condition, "length": length,
+        "num_goals": len(snapshot.goal_positions), "crossings": int(snapshot.crossings),
+        "orders": tuple(tuple(int(g) for g in o) for o in snapshot.orders),
+        "entries": reader.entries, "scores": [float(p.score) for p in snapshot.players],
+        "expert_direction": None if bot is None else bot.direction,
+        "last_visible_step": reader.last_visible if reader.players > 1 else None,
+    }
+    if played.recording is not None:
+        result["recording"] = played.recording
     return result
 
 

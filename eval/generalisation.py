@@ -36,9 +36,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite import probes, suite
+from goalcycle_suite import probes, seeds, suite
 from goalcycle_suite.arenas.layout import sample_layout
-from goalcycle_suite.params import TaskParams
 from goalcycle_suite.tasks import topology
 
 from eval import plotting
@@ -168,7 +167,7 @@ def seeds_with_crossings(task: str, crossings: int, count: int, start: int,
                          f"possible are {topology.possible_crossings(params.num_goals)}")
     found = []
     for seed in range(start, start + limit):
-        probes.check_training_seed(seed)
+        seeds.check_training_seed(seed)
         layout = sample_layout(params, np.random.default_rng(list(probes.episode_seed(seed))), 2)
         if layout.crossings == crossings:
             found.append(seed)

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
-from goalcycle_suite import probes
+from goalcycle_suite import probes, seeds
 
 from eval import plotting
 from eval.common import PolicySpec, SectionResult, Settings
@@ -132,8 +132,8 @@ def evaluate(policy: PolicySpec, settings: Settings, config: RecallConfig | None
         recordings = _record(policy, settings, specs, out_dir)
     return {"config": dataclasses.asdict(config), "trial_steps": trial,
             "episode_length": config.trials * trial, "episodes": episodes, "table": table,
-            "seeds": sorted({e["seed"] for e in episodes if not probes.is_probe_seed(e["seed"])}),
-            "probe_seeds": sorted({e["seed"] for e in episodes if probes.is_probe_seed(e["seed"])}),
+            "seeds": sorted({e["seed"] for e in episodes if not seeds.is_probe_seed(e["seed"])}),
+            "probe_seeds": sorted({e["seed"] for e in episodes if seeds.is_probe_seed(e["seed"])}),
             "recordings": recordings}
 
 

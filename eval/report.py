@@ -35,10 +35,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite import probes
+from goalcycle_suite import seeds
 
-from eval.common import (EVAL_SEED_BASE, REFERENCE_POLICIES, PolicySpec, SectionResult,
-                         Settings)
+from eval.common import REFERENCE_POLICIES, PolicySpec, SectionResult, Settings
 
 SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural")
 SECTION_MODULES = {name: f"eval.{name}" for name in SECTIONS}
@@ -125,11 +124,12 @@ def seeds_text(settings: Settings) -> str:
             f"above `seed_base` = {settings.seed_base} (each section adds its own offset; "
             f"the seeds it used are listed under it and in report.json as "
             f"`sections.<name>.numbers.seeds`). They lie below the probes' reserved range "
-            f"[{probes.PROBE_SEED_MIN}, {probes.PROBE_SEED_MAX}] and far above any training "
-            f"seed (agent_mpo/run.py draws `--seed + episode`; the default base is "
-            f"{EVAL_SEED_BASE}), so no evaluation world is a training world. Probe worlds use "
-            f"their reserved probe seeds, which training never draws "
-            f"(goalcycle_suite.probes.check_training_seed).")
+            f"[{seeds.PROBE_SEED_MIN}, {seeds.PROBE_SEED_MAX}]; the default base "
+            f"{seeds.HELD_OUT_SEED_MIN} lies above every training world (training draws its "
+            f"worlds below {seeds.TRAINING_SEED_LIMIT}; goalcycle_suite.seeds holds the "
+            f"ranges), so no evaluation world is a training world. Probe worlds use their "
+            f"reserved probe seeds, which training never draws "
+            f"(goalcycle_suite.seeds.check_training_seed).")
 
 
 def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
@@ -206,7 +206,7 @@ def _report_json(policy, settings, sections, baselines, entries, skipped, starte
         "sections_requested": list(sections),
         "baselines": list(baselines),
         "held_out_seeds": {"seed_base": settings.seed_base,
-                           "probe_seed_range": [probes.PROBE_SEED_MIN, probes.PROBE_SEED_MAX],
+                           "probe_seed_range": [seeds.PROBE_SEED_MIN, seeds.PROBE_SEED_MAX],
                            "by_section": {e["name"]: e["result"].numbers.get("seeds")
                                           for e in entries},
                            "probe_seeds_by_section": {e["name"]: e["result"].numbers.get("probe_seeds")

@@ -6,6 +6,9 @@ E: the expert's score with no dropout; A_full, A_solo, A_half: the agent's score
 the expert present all episode ("no" dropout), never ("full") and for the first half
 ("half"). An independent agent scores CT ~ 0, a pure follower ~ 0.75, and an agent that
 follows and then remembers ~ 1.
+
+`run_jobs` is the process pool that measure_ct's seeds and eval's sections (through
+eval.parallel) run their episodes in.
 """
 
 from __future__ import annotations
@@ -14,9 +17,11 @@ import concurrent.futures
 import dataclasses
 import math
 import multiprocessing
-from typing import Any, Callable, Iterable, Mapping
+import os
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+import tqdm
 
 from goalcycle_suite import suite
 from goalcycle_suite.loop import play_episode
@@ -96,15 +101,48 @@ def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[i
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one seed")
-    if workers < 1:
-        raise ValueError(f"workers={workers!r} must be >= 1")
-    if workers == 1:
-        results = [_seed_result(make_actor, task, s, task_kwargs) for s in seeds]
-    else:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-            results = list(pool.map(_seed_result, [make_actor] * len(seeds), [task] * len(seeds),
-                                    seeds, [task_kwargs] * len(seeds)))
+    results = run_jobs(_seed_result, [(make_actor, task, s, task_kwargs) for s in seeds],
+                       workers, progress=False)
     mean = lambda field: float(np.mean([getattr(r, field) for r in results]))
     return CTResult(ct=mean("ct"), expert=mean("expert"), full=mean("full"), solo=mean("solo"),
                     half=mean("half"), per_seed=tuple(results))
+
+
+# ---- the process pool ---------------------------------------------------------------
+
+
+def default_workers() -> int:
+    """The cores this process may use."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else (os.cpu_count() or 1))
+
+
+def run_jobs(function: Callable[..., Any], jobs: Sequence[tuple], workers: int = 1,
+             progress: bool = True, description: str = "episodes") -> list[Any]:
+    """[function(*job) for job in jobs], in order, in `workers` processes (spawned).
+
+    Every job is a picklable function and arguments that fix its episode completely (its
+    world seed among them), so 1 or N processes give the same results in the same order.
+    With one worker or one job everything runs in this process.
+    """
+    if workers < 1:
+        raise ValueError(f"workers={workers!r} must be >= 1")
+    jobs = list(jobs)
+    bar = tqdm.tqdm(total=len(jobs), desc=description, disable=not progress, leave=False,
+                    dynamic_ncols=True)
+    try:
+        if workers == 1 or len(jobs) <= 1:
+            results = []
+            for job in jobs:
+                results.append(function(*job))
+                bar.update(1)
+            return results
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)),
+                                                    mp_context=context) as pool:
+            futures = [pool.submit(function, *job) for job in jobs]
+            for _ in concurrent.futures.as_completed(futures):
+                bar.update(1)
+            return [f.result() for f in futures]
+    finally:
+        bar.close()

@@ -13,11 +13,12 @@ different colour sets, every palette colour included.
 
 Seeds. A probe's world is the first episode of `suite.load(..., task_kwargs={"random":
 seed})`, with `seed` in the reserved probe range [PROBE_SEED_MIN, PROBE_SEED_MAX]
-= [10**9, 2**32 - 1]. **Training, ADR and every other evaluation must draw their
-`random` seeds below PROBE_SEED_MIN** (`check_training_seed` raises for one that is
-not), so no training episode is ever played in a probe world. Each probe also lists
-the four-integer `episode_seed` its world is drawn from
-(`sample_layout(params, np.random.default_rng(list(episode_seed)), players)`).
+= [10**9, 2**32 - 1] (goalcycle_suite.seeds holds every seed range). **Training, ADR
+and every other evaluation must draw their `random` seeds below PROBE_SEED_MIN**
+(`check_training_seed` raises for one that is not), so no training episode is ever
+played in a probe world. Each probe also lists the four-integer `episode_seed` its world
+is drawn from (`sample_layout(params, np.random.default_rng(list(episode_seed)),
+players)`).
 
 Demonstrations. Each probe ships one 1800-step MCAP recording in data/probes/<name>.mcap
 (`RecordingEnvironment`): the demonstrator is the focal player 0, alone in the world,
@@ -51,27 +52,14 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
 from goalcycle_suite.loop import play_episode
 from goalcycle_suite.params import TaskParams
+# The probe range and its check are goalcycle_suite.seeds' (re-exported: probes.PROBE_SEED_MIN).
+from goalcycle_suite.seeds import (PROBE_SEED_MAX, PROBE_SEED_MIN, check_training_seed,
+                                   is_probe_seed)
 
-PROBE_SEED_MIN = 10**9
-PROBE_SEED_MAX = 2**32 - 1
 # The repository's data/probes; GOALCYCLE_PROBES_DIR points elsewhere (an installed copy).
 DATA_DIR = Path(os.environ.get("GOALCYCLE_PROBES_DIR")
                 or Path(__file__).resolve().parent.parent / "data" / "probes")
 DEMONSTRATION_STEPS = 1800
-
-
-def is_probe_seed(seed: int) -> bool:
-    """True for a `random` seed in the range reserved for the probes."""
-    return PROBE_SEED_MIN <= int(seed) <= PROBE_SEED_MAX
-
-
-def check_training_seed(seed: int) -> int:
-    """`seed`, or ValueError when it lies in the probes' reserved range."""
-    if is_probe_seed(seed):
-        raise ValueError(f"seed {seed} is reserved for the probe tasks "
-                         f"([{PROBE_SEED_MIN}, {PROBE_SEED_MAX}]); training and evaluation "
-                         f"seeds must be below {PROBE_SEED_MIN}")
-    return int(seed)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""eval/: the CT, recall and generalisation sections, the report and the CLI.
+"""eval/: the CT, recall and generalisation sections, the episode runner, the report and
+the CLI.
 
 Everything runs on the reference policies (goalcycle_suite.bots.baselines), whose place
 on each scale is known, except one end-to-end report from a smoke-sized agent checkpoint
@@ -20,9 +21,10 @@ from eval import ct, recall, report
 from eval import generalisation as gen
 from eval.__main__ import main
 from eval.common import Settings
-from eval.episodes import EpisodeSpec, play
+from eval.episodes import EpisodeObserver, EpisodeSpec, build_env, play, run_episode
 from eval.parallel import run_jobs
 from goalcycle_suite import probes, suite
+from goalcycle_suite.seeds import PROBE_SEED_MIN
 
 QUICK = Settings(quick=True, progress=False, recordings_per_section=0)
 
@@ -108,6 +110,50 @@ def test_results_do_not_depend_on_the_number_of_workers():
     assert one[0].visible_steps == 100
 
 
+def test_eval_runs_its_episodes_in_the_suites_pool():
+    from eval import parallel
+    from goalcycle_suite import metrics
+    assert parallel.run_jobs is metrics.run_jobs  # measure_ct's pool too
+
+
+# ---- the episode runner ------------------------------------------------------------------
+
+
+def test_the_episode_runner_calls_its_observer_in_every_state_and_records(tmp_path):
+    calls = []
+
+    class Log(EpisodeObserver):
+        def started(self, env, actor):
+            calls.append("started")
+
+        def reset(self, env, timestep):
+            calls.append(("reset", env.task.snapshot(env.physics).step))
+
+        def acted(self, env, actor, step):
+            calls.append(("acted", step, env.task.snapshot(env.physics).step))
+
+        def stepped(self, env, timestep, step):
+            calls.append(("stepped", step, env.task.snapshot(env.physics).step))
+
+    spec = EpisodeSpec("four_goals", {"random": 900_050_000, "episode_length": 3,
+                                      "world_size": 16.0})
+    path = tmp_path / "recordings" / "episode.mcap"
+    played = run_episode(ref("random"), build_env(spec), Log(), record=str(path),
+                         source="eval test", metadata={"note": "runner"})
+    assert calls == ["started", ("reset", 0), ("acted", 0, 0), ("stepped", 1, 1),
+                     ("acted", 1, 1), ("stepped", 2, 2), ("acted", 2, 2), ("stepped", 3, 3)]
+    assert played.steps == 3 and played.snapshot.step == 3
+    assert played.recording == str(path) and os.listdir(path.parent) == ["episode.mcap"]
+    from goalcycle_suite.recording import read_trajectory
+    trajectory = read_trajectory(str(path))
+    assert trajectory.num_steps == 3
+    assert trajectory.metadata["note"] == "runner"
+    assert trajectory.metadata["policy"] == ref("random").label
+    assert trajectory.source == "eval test"
+    unrecorded = run_episode(ref("random"), build_env(spec))  # no observer, no recording
+    assert unrecorded.recording is None and unrecorded.snapshot.step == 3
+
+
 def test_a_dropout_step_ends_probabilistic_dropout():
     spec = EpisodeSpec("five_goals", {"random": 900_040_000, "episode_length": 300,
                                       "dropout": "probabilistic", "dropout_probability": 0.0},
@@ -165,7 +211,7 @@ def test_complexities_map_onto_the_evaluated_ranges():
 @pytest.mark.parametrize("task,crossings", [("four_goals", 1), ("five_goals", 5), ("six_goals", 7)])
 def test_seed_search_finds_worlds_with_the_crossings_asked_for(task, crossings):
     seeds = gen.seeds_with_crossings(task, crossings, 2, 900_030_000, {"coplayer": "bot"})
-    assert len(seeds) == 2 and all(900_030_000 <= s < probes.PROBE_SEED_MIN for s in seeds)
+    assert len(seeds) == 2 and all(900_030_000 <= s < PROBE_SEED_MIN for s in seeds)
     env = suite.load("goalcycle", task, task_kwargs={"random": seeds[0], "coplayer": "bot"})
     env.reset()
     assert env.task.snapshot(env.physics).crossings == crossings

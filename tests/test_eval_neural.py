@@ -1,7 +1,8 @@
-"""Tests of eval/neural.py: the attention-map probe on synthetic features (no social
-neurons where nothing encodes the expert; the encoding units where a few do, with the
-interventions behaving), the goal-neuron search, and belief recording on a smoke
-checkpoint (agent_mpo.actor.Actor.belief)."""
+"""Tests of the neural section: the attention-map probe (eval/attention_probe.py) on
+synthetic features (no social neurons where nothing encodes the expert; the encoding
+units where a few do, with the interventions behaving), the goal-neuron search
+(eval/goal_neurons.py), and belief recording on a smoke checkpoint (eval/neural.py,
+agent_mpo.actor.Actor.belief)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from eval import neural
+from eval import attention_probe, goal_neurons, neural
 from eval.common import PolicySpec, Settings
 from jax_cache import compilation_cache_dir
 
@@ -39,7 +40,7 @@ def synthetic(seed, n=6000, d=D, informative=(), strength=2.0):
 def test_no_social_neurons_in_features_without_information_about_the_expert(seed):
     features, labels = synthetic(10 + seed, n=4000)
     labels = np.random.default_rng(seed).permutation(labels)  # unrelated to the features
-    probe = neural.fit_probe(features, labels, seed)
+    probe = attention_probe.fit_probe(features, labels, seed)
     assert probe.social == () and probe.social_mass == 0.0
     assert probe.attention.max() < 3.0 / D  # nothing singled out: near uniform 1/D
     assert abs(probe.accuracy["test"] - 0.5) < 0.05
@@ -48,7 +49,7 @@ def test_no_social_neurons_in_features_without_information_about_the_expert(seed
 
 def test_the_probe_finds_the_units_that_encode_the_experts_presence():
     features, labels = synthetic(20, informative=INFORMATIVE)
-    probe = neural.fit_probe(features, labels, 0)
+    probe = attention_probe.fit_probe(features, labels, 0)
     assert probe.social and set(probe.social) <= set(INFORMATIVE)
     assert probe.social_mass > 0.5
     assert all(probe.attention[u] < 0.05 for u in range(D) if u not in INFORMATIVE)
@@ -59,19 +60,19 @@ def test_the_probe_finds_the_units_that_encode_the_experts_presence():
     assert acc["all_replaced"] < 0.6
     assert 0.45 < probe.chance < 0.55
     # logits() on raw features reproduces the test accuracy.
-    _, test = neural.split(len(labels), 0)
+    _, test = attention_probe.split(len(labels), 0)
     predicted = np.argmax(probe.logits(features[test]), axis=1)
     assert np.mean(predicted == labels[test]) == pytest.approx(acc["test"])
 
 
 def test_the_probe_is_deterministic_for_a_seed():
     features, labels = synthetic(30, n=1500, d=32, informative=(5,))
-    a, b = (neural.fit_probe(features, labels, 4) for _ in range(2))
+    a, b = (attention_probe.fit_probe(features, labels, 4) for _ in range(2))
     np.testing.assert_array_equal(a.attention, b.attention)
     assert a.accuracy == b.accuracy and a.social == b.social and a.social[0] == 5
-    c = neural.fit_probe(features, labels, 5)
+    c = attention_probe.fit_probe(features, labels, 5)
     assert not np.array_equal(a.attention, c.attention)  # another split and draws
-    summary = neural.summarise_probes([a, c])
+    summary = attention_probe.summarise_probes([a, c])
     assert summary["social_neuron_counts"][5] == 2 and summary["seeds"] == [4, 5]
     json.dumps(summary)
 
@@ -80,7 +81,7 @@ def test_the_objectives_gradient_matches_finite_differences():
     rng = np.random.default_rng(0)
     z = rng.normal(size=(200, 8)).astype(np.float32)
     onehot = np.eye(2)[rng.integers(0, 2, 200)]
-    f = neural._objective(z.astype(np.float64), onehot, 1e-2, 1e-2)
+    f = attention_probe.objective(z.astype(np.float64), onehot, 1e-2, 1e-2)
     x = rng.normal(0.0, 0.5, 8 * 3 + 2)
     _, grad = f(x)
     eps = 1e-6
@@ -92,15 +93,15 @@ def test_the_objectives_gradient_matches_finite_differences():
 def test_probe_arguments_are_checked():
     features, labels = synthetic(0, n=100)
     with pytest.raises(ValueError, match="labels must be 0 or 1"):
-        neural.fit_probe(features, labels + 1)
+        attention_probe.fit_probe(features, labels + 1)
     with pytest.raises(ValueError, match=r"must be \(N, D\) and \(N,\)"):
-        neural.fit_probe(features[:50], labels)
+        attention_probe.fit_probe(features[:50], labels)
     with pytest.raises(ValueError, match="non-finite"):
-        neural.fit_probe(np.where(features > 3, np.nan, features), labels)
+        attention_probe.fit_probe(np.where(features > 3, np.nan, features), labels)
     with pytest.raises(ValueError, match="threshold=1.5"):
-        neural.fit_probe(features, labels, threshold=1.5)
+        attention_probe.fit_probe(features, labels, threshold=1.5)
     with pytest.raises(ValueError, match="train_fraction"):
-        neural.split(10, 0, 1.0)
+        attention_probe.split(10, 0, 1.0)
 
 
 # ------------------------------------------------------------------ goal neurons
@@ -115,7 +116,7 @@ def test_goal_neuron_search_by_variance_and_correlation():
     features[:, 9] *= 10.0                                      # loud, but unrelated
     features[:, 2] = 0.7                                        # constant
     episodes = np.repeat(np.arange(3), n // 3)
-    found = neural.goal_neuron_search(features, inside, episodes)
+    found = goal_neurons.goal_neuron_search(features, inside, episodes)
     assert found["goal_neuron"] == 5 and found["goal_neuron_correlation"] > 0.85
     for u in (5, 9):
         assert found["correlation"][u] == pytest.approx(
@@ -125,7 +126,7 @@ def test_goal_neuron_search_by_variance_and_correlation():
     assert found["goal_neuron_variance_rank"] == 2
     assert np.isnan(found["correlation"][2])  # a constant unit has no correlation
     assert found["inside_share"] == pytest.approx(inside.mean())
-    never = neural.goal_neuron_search(features, np.zeros(n, bool), episodes)
+    never = goal_neurons.goal_neuron_search(features, np.zeros(n, bool), episodes)
     assert never["goal_neuron"] is None and never["top_by_correlation"] == []
 
 

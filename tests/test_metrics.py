@@ -85,3 +85,13 @@ def test_followers_alone_in_the_world_stand_still(name):
     play_episode(env, baselines.BASELINES[name](env))
     snapshot = env.task.snapshot(env.physics)
     assert len(snapshot.players) == 1 and snapshot.players[0].score == 0
+
+
+def test_the_pool_keeps_the_jobs_order_in_any_number_of_processes():
+    jobs = [(2, 3), (3, 2), (5, 1)]
+    assert metrics.run_jobs(pow, jobs, workers=1, progress=False) == [8, 9, 5]
+    assert metrics.run_jobs(pow, jobs, workers=2, progress=False) == [8, 9, 5]
+    with pytest.raises(ValueError, match="workers=0 must be >= 1"):
+        metrics.run_jobs(pow, jobs, workers=0)
+    with pytest.raises(ValueError, match="workers=0 must be >= 1"):
+        metrics.measure_ct(baselines.random_policy, seeds=[0], workers=0)
