@@ -125,7 +125,7 @@ class Torso(nn.Module):
 _GATES = ("i", "f", "g", "o")
 
 
-def _lstm_weights(lstm_params):
+def lstm_weights(lstm_params):
     """OptimizedLSTMCell's parameters as one input kernel, one recurrent kernel, one bias
     (gate order i, f, g, o), so that the fused unroll needs no parameters of its own."""
     wx = jnp.concatenate([lstm_params["i" + g]["kernel"] for g in _GATES], axis=-1)
@@ -311,7 +311,7 @@ class Networks:
         encoded = self._torso.apply(variables, lidar, prev_reward, method=Torso.encode)
         keep = 1.0 - is_first.astype(jnp.float32)
         if self.config.memory == "lstm":
-            wx, wh, b = _lstm_weights(params["torso"]["memory"]["lstm"])
+            wx, wh, b = lstm_weights(params["torso"]["memory"]["lstm"])
             beliefs, c, h = lstm_unroll(wx, wh, b, carry[0], carry[1], encoded, keep)
             return beliefs, (c, h)
         t, batch = encoded.shape[:2]

@@ -58,7 +58,7 @@ from agent_mpo.actor import Actor
 from agent_mpo.process_settings import limit_blas_threads
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
-from agent_mpo.networks import Networks, _lstm_weights, lstm_unroll
+from agent_mpo.networks import Networks, lstm_weights, lstm_unroll
 
 
 def fake_batch(config, rng):
@@ -127,7 +127,7 @@ def bare_lstm_stepper(config, implementation):
             _, ys = jax.lax.scan(lambda carry, x: cell.apply(params, carry, x),
                                  (zeros, zeros), xs)
         else:
-            wx, wh, bias = _lstm_weights(params["params"])
+            wx, wh, bias = lstm_weights(params["params"])
             ys, _, _ = lstm_unroll(wx, wh, bias, zeros, zeros, xs, jnp.ones((t, b)))
         return jnp.mean(ys ** 2)
 

@@ -28,7 +28,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from agent_mpo.held_out_ct import FIRST_HELD_OUT_SEED  # noqa: E402
+from goalcycle_suite.seeds import HELD_OUT_SEED_MIN  # noqa: E402
 
 STAGES = {
     "a": ("solo navigation", "M----", (("world_size", 16.0), ("num_goals", 2),
@@ -74,7 +74,7 @@ def evaluate(stage: str, logdir: str, eval_seeds: int) -> dict:
     last = rows[-1]
     out = {"stage": stage, "name": STAGES[stage][0], "env_steps": last["env_steps"],
            "wall_hours": last.get("wall_seconds", float("nan")) / 3600.0}
-    seeds = list(range(FIRST_HELD_OUT_SEED, FIRST_HELD_OUT_SEED + eval_seeds))
+    seeds = list(range(HELD_OUT_SEED_MIN, HELD_OUT_SEED_MIN + eval_seeds))
     if stage == "a":
         agent, bot = solo_scores(logdir, seeds)
         out.update(agent_score=agent, bot_score=bot, figure=f"score {agent:.2f} vs bot {bot:.2f}")

@@ -678,7 +678,7 @@ def _plain_unroll(networks, params, carry, lidar, prev_reward, is_first):
 
 
 def test_fused_lstm_unroll_matches_the_flax_cell_in_values_and_gradients():
-    from agent_mpo.networks import _lstm_weights, lstm_unroll
+    from agent_mpo.networks import lstm_weights, lstm_unroll
     config = SMOKE
     networks = Networks(config, ACTION_DIM)
     params = _random_params(networks, seed=11)
@@ -717,9 +717,8 @@ def test_fused_lstm_unroll_matches_the_flax_cell_in_values_and_gradients():
     assert all(np.any(np.asarray(g) != 0) for g in jax.tree.leaves((g_fused[0]["torso"],
                                                                    g_fused[1])))
     # The fused function reads OptimizedLSTMCell's own parameters (no copy to keep in sync).
-    wx, wh, bias = _lstm_weights(params["torso"]["memory"]["lstm"])
+    wx, wh, bias = lstm_weights(params["torso"]["memory"]["lstm"])
     assert wx.shape == (config.torso_sizes[-1], 4 * size) and wh.shape == (size, 4 * size)
-    assert callable(lstm_unroll)
 
 
 def test_sampled_critic_matches_the_critic_on_each_sample():
