@@ -678,7 +678,7 @@ def _plain_unroll(networks, params, carry, lidar, prev_reward, is_first):
 
 
 def test_fused_lstm_unroll_matches_the_flax_cell_in_values_and_gradients():
-    from agent_mpo.networks import lstm_weights, lstm_unroll
+    from agent_mpo.networks import lstm_weights
     config = SMOKE
     networks = Networks(config, ACTION_DIM)
     params = _random_params(networks, seed=11)
