@@ -30,7 +30,7 @@ psutil = pytest.importorskip("psutil")  # which processes listen where
 import jax
 from jax_cache import compilation_cache_dir
 
-from agent_mpo import checkpoint, distributed, run
+from agent_mpo import checkpoint, distributed, ray_cluster, run
 from agent_mpo.adr import Orchestrator
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state
@@ -86,7 +86,7 @@ def test_cpu_budget_and_temp_folder_rules(tmp_path):
         assert path.startswith("/tmp/goalcycle_ray_") and os.path.isdir(path)
         assert "too long" in note and path in note
         assert os.path.realpath(deep / "ray") == os.path.realpath(path)  # linked from the logdir
-        assert len(path) + distributed._SOCKET_SUFFIX <= distributed.UNIX_SOCKET_LIMIT
+        assert len(path) + ray_cluster.SOCKET_PATH_SUFFIX <= ray_cluster.UNIX_SOCKET_LIMIT
     finally:
         shutil.rmtree(path)
     with pytest.raises(SystemExit):
