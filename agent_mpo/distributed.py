@@ -34,7 +34,7 @@ update still runs independent operations in parallel), and environment workers, 
 in NumPy with one BLAS thread (process_settings.limit_blas_threads), run JAX on CPU only
 (JAX_PLATFORMS=cpu). Started locally, Ray keeps its temporary files and logs under
 <logdir>/ray (a short folder under /tmp, linked from there, when the path is too long for
-Unix sockets) and every Ray process listens on 127.0.0.1 only: see init_ray().
+Unix sockets) and every Ray process listens on 127.0.0.1 only: see agent_mpo.ray_cluster.
 """
 
 from __future__ import annotations
