@@ -61,8 +61,8 @@ from agent_mpo.learner import init_state, make_update
 from agent_mpo.networks import Networks, lstm_weights, lstm_unroll
 
 
-def fake_batch(config, rng):
-    t, b = config.unroll_length, config.batch_size
+def fake_batch(config, rng, length=None):
+    t, b = length or config.unroll_length, config.batch_size
     batch = {
         "lidar": rng.random((t, b, 14, 14, 9), dtype=np.float32),
         "prev_reward": rng.integers(-1, 2, (t, b)).astype(np.float32),
@@ -95,7 +95,8 @@ class Stepper:
 def learner_stepper(config):
     networks = Networks(config, action_dim=5)
     state = init_state(networks, jax.random.PRNGKey(0))
-    batch, carry = fake_batch(config, np.random.default_rng(0))
+    # The burn-in's steps are unrolled as well; samples count the trained steps only.
+    batch, carry = fake_batch(config, np.random.default_rng(0), length=config.sequence_length)
     return Stepper(make_update(networks), state, jax.device_put(batch), carry)
 
 
