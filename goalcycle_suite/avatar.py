@@ -23,9 +23,11 @@ transparent: mj_multiRay skips geoms whose alpha is 0.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
+import numba
 import numpy as np
 from dm_control import composer, mjcf
 
@@ -92,6 +94,9 @@ class Avatar(composer.Entity):
         return self._mjcf_root
 
 
+_GROUND_TYPES = (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD))
+
+
 class AvatarHandles:
     """Integer indices into the compiled model for one avatar, looked up once.
 
@@ -110,6 +115,16 @@ class AvatarHandles:
         self.qvel = np.array([bind(j).dofadr for j in avatar.joints], dtype=np.int64).ravel()
         self.ctrl = np.array([bind(a).element_id for a in avatar.drives], dtype=np.int64)
         self.first_person_cam = bind(avatar.first_person).element_id
+        # The same addresses as Python ints, for the per-step scalar reads and writes.
+        self.qpos_adr = tuple(int(i) for i in self.qpos)
+        self.qvel_adr = tuple(int(i) for i in self.qvel)
+        self.ctrl_adr = tuple(int(i) for i in self.ctrl)
+        # Geoms that could block standing up whatever the contact bits (they change with
+        # visibility): not the avatar's own body, not the ground (see room_to_stand).
+        model = physics.model
+        self.stand_candidates = ((np.asarray(model.geom_bodyid) != self.body_id)
+                                 & ~np.isin(model.geom_type, _GROUND_TYPES))
+        self.stand_buffer = np.empty(len(self.stand_candidates), dtype=np.int64)
 
 
 class AvatarState:
@@ -121,20 +136,35 @@ class AvatarState:
         self.visible = True
 
 
+@functools.lru_cache(maxsize=8)
+def _radius_rows(radius: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """What set_radius writes for `radius`: the sphere's aabb row, and the silhouette's
+    (radius, half-height), bounding radius and aabb row (computed once per radius)."""
+    scale = radius / dims.AVATAR_RADIUS
+    r, h = dims.SILHOUETTE_RADIUS * scale, dims.SILHOUETTE_HALF_HEIGHT * scale
+    rows = (np.array((0, 0, 0, radius, radius, radius), dtype=np.float64),
+            np.array((r, h), dtype=np.float64), float(np.hypot(r, h)),
+            np.array((0, 0, 0, r, r, h), dtype=np.float64))
+    for row in rows:
+        if isinstance(row, np.ndarray):
+            row.setflags(write=False)
+    return rows
+
+
 def set_radius(model, handles: AvatarHandles, radius: float) -> None:
     """Resizes the collision sphere, with the bounds MuJoCo culls contacts and rays by,
     and the silhouette in proportion (a crouched avatar is half as big to the sensors)."""
+    sphere_aabb, silhouette_size, silhouette_rbound, silhouette_aabb = _radius_rows(float(radius))
+    size, rbound, aabb = model.geom_size, model.geom_rbound, model.geom_aabb
     g = handles.geom_id
-    model.geom_size[g, 0] = radius
-    model.geom_rbound[g] = radius
-    model.geom_aabb[g] = (0, 0, 0, radius, radius, radius)
+    size[g, 0] = radius
+    rbound[g] = radius
+    aabb[g] = sphere_aabb
     s = handles.silhouette_id
     if s >= 0:
-        scale = radius / dims.AVATAR_RADIUS
-        r, h = dims.SILHOUETTE_RADIUS * scale, dims.SILHOUETTE_HALF_HEIGHT * scale
-        model.geom_size[s, :2] = (r, h)
-        model.geom_rbound[s] = np.hypot(r, h)
-        model.geom_aabb[s] = (0, 0, 0, r, r, h)
+        size[s, :2] = silhouette_size
+        rbound[s] = silhouette_rbound
+        aabb[s] = silhouette_aabb
 
 
 def set_visible(model, handles: AvatarHandles, visible: bool, collides: bool = True) -> None:
@@ -151,15 +181,66 @@ def set_visible(model, handles: AvatarHandles, visible: bool, collides: bool = T
     model.geom_conaffinity[g] = ((WORLD_BITS | AVATAR_BITS) if visible else WORLD_BITS) if collides else 0
 
 
+@numba.njit(cache=True)
+def _pushes_up(geoms, frames, geom_id):
+    """True when a contact of `geom_id` among the rows of `geoms` (geom1, geom2) and
+    `frames` (the contact frame; its first row is the normal, from geom1 to geom2)
+    pushes it upwards."""
+    for i in range(geoms.shape[0]):
+        if geoms[i, 1] == geom_id:
+            up = frames[i, 2]
+        elif geoms[i, 0] == geom_id:
+            up = -frames[i, 2]
+        else:
+            continue
+        if up > 0.3:
+            return True
+    return False
+
+
 def is_grounded(data, geom_id: int) -> bool:
     """True when some contact of the sphere pushes it upwards (floor, log top, slope)."""
     ncon = data.ncon
     if ncon == 0:
         return False
-    geoms = data.contact.geom[:ncon]
-    normal_z = data.contact.frame[:ncon, 2]  # contact normal points from geom1 to geom2
-    up = np.where(geoms[:, 1] == geom_id, normal_z, np.where(geoms[:, 0] == geom_id, -normal_z, 0.0))
-    return bool(np.any(up > 0.3))
+    contact = data.contact
+    return _pushes_up(contact.geom[:ncon], contact.frame[:ncon], geom_id)
+
+
+@numba.njit(cache=True)
+def _stand_candidates(contype, conaffinity, xpos, xmat, rbound, aabb, allowed, g, centre,
+                      reach, out):
+    """Writes into `out` the geoms (in order) that geom g collides with, that `allowed`
+    admits and that come within `reach` (+ STAND_TOLERANCE) of `centre`: by their
+    bounding spheres and by their boxes (`aabb` in the geom's frame, which holds the
+    geom); returns how many. The others cannot overlap a sphere of radius `reach` there."""
+    own_type, own_affinity = contype[g], conaffinity[g]
+    limit = reach + STAND_TOLERANCE
+    n = 0
+    for i in range(contype.shape[0]):
+        if not allowed[i] or ((contype[i] & own_affinity) | (conaffinity[i] & own_type)) == 0:
+            continue
+        dx = xpos[i, 0] - centre[0]
+        dy = xpos[i, 1] - centre[1]
+        dz = xpos[i, 2] - centre[2]
+        if not math.sqrt(dx * dx + dy * dy + dz * dz) < rbound[i] + reach + STAND_TOLERANCE:
+            continue
+        # The centre in the geom's frame, relative to its box's centre.
+        qx = centre[0] - xpos[i, 0]
+        qy = centre[1] - xpos[i, 1]
+        qz = centre[2] - xpos[i, 2]
+        gap2 = 0.0
+        for axis in range(3):
+            local = (qx * xmat[i, axis] + qy * xmat[i, 3 + axis] + qz * xmat[i, 6 + axis]
+                     - aabb[i, axis])
+            excess = abs(local) - aabb[i, 3 + axis]
+            if excess > 0.0:
+                gap2 += excess * excess
+        if gap2 >= limit * limit:
+            continue
+        out[n] = i
+        n += 1
+    return n
 
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -176,7 +257,6 @@ def headroom(model, data, handles: AvatarHandles, position: np.ndarray) -> float
     return np.inf if d < 0 else d
 
 
-_GROUND_TYPES = (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD))
 STAND_TOLERANCE = 0.01  # m of overlap a standing-up sphere may have (contact slop)
 
 
@@ -193,14 +273,13 @@ def room_to_stand(model, data, handles: AvatarHandles, position: np.ndarray) -> 
     g = handles.geom_id
     centre = np.array([position[0], position[1],
                        position[2] + dims.AVATAR_RADIUS - dims.CROUCH_RADIUS])
-    contype, conaffinity = model.geom_contype[g], model.geom_conaffinity[g]
-    collides = ((model.geom_contype & conaffinity) | (model.geom_conaffinity & contype)) != 0
-    near = (np.linalg.norm(data.geom_xpos - centre, axis=1)
-            < model.geom_rbound + dims.AVATAR_RADIUS + STAND_TOLERANCE)
-    candidates = np.flatnonzero(collides & near & (model.geom_bodyid != handles.body_id)
-                                & ~np.isin(model.geom_type, _GROUND_TYPES))
-    if candidates.size == 0:
+    found = handles.stand_buffer
+    n = _stand_candidates(model.geom_contype, model.geom_conaffinity, data.geom_xpos,
+                          data.geom_xmat, model.geom_rbound, model.geom_aabb,
+                          handles.stand_candidates, g, centre, dims.AVATAR_RADIUS, found)
+    if n == 0:
         return True
+    candidates = found[:n].tolist()
     # Try the standing sphere in place, then put the crouched one back.
     saved_pos = data.geom_xpos[g].copy()
     saved_radius = float(model.geom_size[g, 0])
@@ -216,6 +295,14 @@ def room_to_stand(model, data, handles: AvatarHandles, position: np.ndarray) -> 
         set_radius(model, handles, saved_radius)
 
 
+# Per-step constants, bound once (the same products the expressions below always gave).
+_DRIVE_FORCE = dims.AVATAR_MASS * dims.MAX_DRIVE_ACCEL
+_LOOK_STEP = dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP
+_CROUCH_DROP = dims.AVATAR_RADIUS - dims.CROUCH_RADIUS
+_MAX_SPEED, _TURN_RATE, _MAX_PITCH = dims.MAX_SPEED, dims.MAX_TURN_RATE, dims.MAX_PITCH
+_THRESHOLD = dims.ACTION_THRESHOLD
+
+
 def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: float) -> None:
     """Caps the drive force's norm, not each world axis, at AVATAR_MASS * MAX_DRIVE_ACCEL.
 
@@ -226,50 +313,54 @@ def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: fl
     velocity error (at the start of each control step) keeps the force along the error
     and its norm within the cap; below saturation the split changes nothing.
     """
-    force = dims.AVATAR_MASS * dims.MAX_DRIVE_ACCEL
+    force = _DRIVE_FORCE
     error = math.hypot(error_x, error_y)
     if error > 0.0:
         cap_x, cap_y = force * abs(error_x) / error, force * abs(error_y) / error
     else:
         cap_x = cap_y = force
     ranges = model.actuator_forcerange
-    ranges[handles.ctrl[0]] = (-cap_x, cap_x)
-    ranges[handles.ctrl[1]] = (-cap_y, cap_y)
+    ax, ay = handles.ctrl_adr
+    ranges[ax, 0] = -cap_x
+    ranges[ax, 1] = cap_x
+    ranges[ay, 0] = -cap_y
+    ranges[ay, 1] = cap_y
 
 
 def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
                  action: np.ndarray) -> None:
     """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes."""
-    qpos, qvel = handles.qpos, handles.qvel
-    yaw = float(data.qpos[qpos[3]])
-    forward, strafe = float(action[0]), float(action[1])
+    x, y, z, yaw_adr = handles.qpos_adr
+    vx, vy, vz, vyaw = handles.qvel_adr
+    qpos, qvel, ctrl = data.qpos, data.qvel, data.ctrl
+    forward, strafe, turn, look, posture = action.tolist()
+    yaw = float(qpos[yaw_adr])
     norm = math.hypot(forward, strafe)
     if norm > 1.0:  # diagonal input is no faster than straight input
         forward, strafe = forward / norm, strafe / norm
     c, s = math.cos(yaw), math.sin(yaw)
-    target_x = dims.MAX_SPEED * (c * forward - s * strafe)
-    target_y = dims.MAX_SPEED * (s * forward + c * strafe)
-    data.ctrl[handles.ctrl[0]] = target_x
-    data.ctrl[handles.ctrl[1]] = target_y
-    limit_drive_force(model, handles, target_x - float(data.qvel[qvel[0]]),
-                      target_y - float(data.qvel[qvel[1]]))
-    data.qvel[qvel[3]] = dims.MAX_TURN_RATE * action[2]
-    pitch = state.pitch + dims.MAX_LOOK_RATE * dims.CONTROL_TIMESTEP * float(action[3])
-    state.pitch = min(max(pitch, -dims.MAX_PITCH), dims.MAX_PITCH)
+    target_x = _MAX_SPEED * (c * forward - s * strafe)
+    target_y = _MAX_SPEED * (s * forward + c * strafe)
+    cx, cy = handles.ctrl_adr
+    ctrl[cx] = target_x
+    ctrl[cy] = target_y
+    limit_drive_force(model, handles, target_x - float(qvel[vx]), target_y - float(qvel[vy]))
+    qvel[vyaw] = _TURN_RATE * turn
+    pitch = state.pitch + _LOOK_STEP * look
+    state.pitch = -_MAX_PITCH if pitch < -_MAX_PITCH else (
+        _MAX_PITCH if pitch > _MAX_PITCH else pitch)
 
-    posture = action[4]
-    drop = dims.AVATAR_RADIUS - dims.CROUCH_RADIUS
-    if posture < -dims.ACTION_THRESHOLD:
+    if posture < -_THRESHOLD:
         if not state.crouched:  # shrink and lower the centre: the feet stay put
             state.crouched = True
             set_radius(model, handles, dims.CROUCH_RADIUS)
-            data.qpos[qpos[2]] -= drop
+            qpos[z] -= _CROUCH_DROP
         return
     if state.crouched:
-        if not room_to_stand(model, data, handles, data.qpos[qpos[:3]]):
+        if not room_to_stand(model, data, handles, qpos[handles.qpos[:3]]):
             return  # something in the way: stay crouched
         state.crouched = False
         set_radius(model, handles, dims.AVATAR_RADIUS)
-        data.qpos[qpos[2]] += drop
-    if posture > dims.ACTION_THRESHOLD and is_grounded(data, handles.geom_id):
-        data.qvel[qvel[2]] = dims.JUMP_SPEED
+        qpos[z] += _CROUCH_DROP
+    if posture > _THRESHOLD and is_grounded(data, handles.geom_id):
+        qvel[vz] = dims.JUMP_SPEED

@@ -45,15 +45,13 @@ def steer_towards(position: np.ndarray, yaw: float, target: np.ndarray,
     is straight whichever way the avatar faces; the turn command turns it to face the
     way it goes, in proportion to the heading error.
     """
-    dx, dy = float(target[0] - position[0]), float(target[1] - position[1])
-    action = np.zeros(5)
+    dx, dy = float(target[0]) - float(position[0]), float(target[1]) - float(position[1])
     if math.hypot(dx, dy) < 1e-6:
-        return action
+        return np.zeros(5)
     heading_error = (math.atan2(dy, dx) - yaw + math.pi) % (2 * math.pi) - math.pi
-    action[0] = speed_fraction * math.cos(heading_error)
-    action[1] = speed_fraction * math.sin(heading_error)
-    action[2] = min(max(3.0 * heading_error, -1.0), 1.0)
-    return action
+    return np.array([speed_fraction * math.cos(heading_error),
+                     speed_fraction * math.sin(heading_error),
+                     min(max(3.0 * heading_error, -1.0), 1.0), 0.0, 0.0])
 
 
 def detour_around_goals(position: np.ndarray, target: int, goal_positions: np.ndarray,

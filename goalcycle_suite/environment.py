@@ -1,44 +1,146 @@
 """`GoalCycleEnvironment`: a composer.Environment with a lean control step.
 
-Composer's generic step runs hooks and an observation update around every physics
-substep. GoalCycle3D's task has no substep hooks and reads its observations once per
-control step, so this step advances all substeps in one `mj_step` call and updates the
-observations once; episodes, specs and observables are otherwise composer's own.
+Composer's generic step runs the substep hooks and ticks the observation updater around
+every physics substep, and buffers every observation. GoalCycle3D's task has no substep
+hooks and reads its observations once per control step. When that holds (no substep
+hooks; every enabled observable plain: no delay, update interval, buffer or aggregator,
+as all of the task's are; `legacy_step=False`, this environment's default), this step
+advances all substeps in one `mj_step(model, data, n)` (what dm_control's
+`Physics.step(n)` runs, with the same check of MuJoCo's warning counts, without the
+cost of its context manager) and calls each observable once, after the `after_step`
+hooks, copying its value unless the task says the value is a new array: what
+composer's updater returns for such observables. Otherwise it is composer's step.
+Resets, specs, hooks and observables are composer's own.
+
+`tests/test_trajectory_composer_step.py` checks that this step returns the same time
+steps and MuJoCo states, bit for bit, as `composer.Environment.step`. One difference
+is left: after a physics error (a MuJoCo warning, upon which MuJoCo also resets the
+state) composer stops at the failing substep and this step after the last one.
 """
 
 from __future__ import annotations
 
 import dm_env
 import mujoco
+import numpy as np
+from absl import logging
 from dm_control import composer
+from dm_control.composer.observation import updater as obs_updater
 from dm_control.rl import control
 
-_BAD_QACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+
+def _is_plain(observable) -> bool:
+    """True when composer's updater would return the observable's value as it is, taken
+    at the end of the control step (the updater reads each setting as `x or default`)."""
+    return (observable.aggregator is None
+            and (observable.update_interval or obs_updater.DEFAULT_UPDATE_INTERVAL) == 1
+            and (observable.delay or obs_updater.DEFAULT_DELAY) == 0
+            and (observable.buffer_size or obs_updater.DEFAULT_BUFFER_SIZE) == 1)
+
+
+_SUBSTEP_HOOKS = ("before_substep", "after_substep")
+
+
+def _has_substep_hooks(task) -> bool:
+    """True when the task or one of its entities overrides a substep hook."""
+    for name in _SUBSTEP_HOOKS:
+        if getattr(type(task), name) is not getattr(composer.Task, name):
+            return True
+        for entity in task.root_entity.iter_entities():
+            if getattr(type(entity), name) is not getattr(composer.Entity, name):
+                return True
+    return False
 
 
 class GoalCycleEnvironment(composer.Environment):
 
+    def __init__(self, task, *args, legacy_step: bool = False, **kwargs):
+        self._plain_observables = None
+        self._substep_extra_hooks = False
+        super().__init__(task, *args, legacy_step=legacy_step, **kwargs)
+
+    def _make_observation_updater(self):
+        # The observables the updater serves: the task's as of this compile.
+        self._updater_observables = self._task.observables
+        return super()._make_observation_updater()
+
+    def add_extra_hook(self, hook_name, hook_callable):
+        super().add_extra_hook(hook_name, hook_callable)
+        if hook_name in _SUBSTEP_HOOKS:
+            self._substep_extra_hooks = True
+            self._plain_observables = None  # composer's step from now on
+
+    def reset(self):
+        timestep = super().reset()
+        # Decided, like composer's updater, once per episode from the enabled observables.
+        self._plain_observables = self._plain_plan()
+        return timestep
+
+    def _plain_plan(self):
+        """[(name, bound callable, returns a new array)] of the enabled observables when
+        this step can read them once per control step; None when composer's step must
+        run."""
+        if (not self._strip_singleton_obs_buffer_dim or self._physics.legacy_step
+                or self._substep_extra_hooks or _has_substep_hooks(self._task)):
+            return None
+        observables = self._updater_observables
+        enabled = [(name, obs) for name, obs in observables.items() if obs.enabled]
+        if not all(_is_plain(obs) for _, obs in enabled):
+            return None
+        # The updater's output mapping is of the observables' own mapping type.
+        self._observation_type = type(observables)
+        # The updater copies every value; a task's own observable that returns a new
+        # array at every call (and has no corruptor) needs no second copy.
+        task_observables = self._task.task_observables
+        fresh = {name for name in getattr(self._task, "fresh_observables", ())
+                 if name in task_observables and observables.get(name) is task_observables[name]
+                 and task_observables[name].corruptor is None}
+        # This episode's MuJoCo structures (a reset may recompile the physics).
+        self._mj_model, self._mj_data = self._physics.model.ptr, self._physics.data.ptr
+        self._warning_counts = self._mj_data.warning.number  # a view of the live counts
+        return [(name, obs.observation_callable(self._physics_proxy, self._random_state),
+                 name in fresh) for name, obs in enabled]
+
+    def _step_physics(self) -> None:
+        """`Physics.step(n)` without its context manager: the same `mj_step`s, and the same
+        PhysicsError when some MuJoCo warning's count rose (dm_control's check)."""
+        counts = self._warning_counts
+        before = counts.tolist()
+        mujoco.mj_step(self._mj_model, self._mj_data, self._n_sub_steps)
+        after = counts.tolist()
+        if after != before:
+            names = [name for name, b, a in zip(mujoco.mjtWarning.__members__, before, after)
+                     if a > b]
+            message = f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
+            if getattr(self._physics, "_warnings_cause_exception", True):
+                raise control.PhysicsError(message)
+            logging.warning(message)
+
     def step(self, action):
-        if self._reset_next_step:
-            return self.reset()
-        physics = self._physics
+        plain = self._plain_observables
+        if plain is None or self._reset_next_step:
+            return super().step(action)
+        physics = self._physics_proxy
         # Validation happens first: a bad action raises before anything has changed.
-        self._hooks.before_step(self._physics_proxy, action, self._random_state)
-        self._observation_updater.prepare_for_next_control_step()
-        model, data = physics.model.ptr, physics.data.ptr
-        warnings_before = data.warning[_BAD_QACC].number
-        mujoco.mj_step(model, data, nstep=self._n_sub_steps)
-        if data.warning[_BAD_QACC].number > warnings_before:
-            raise control.PhysicsError(f"physics diverged at time {data.time:.3f} s")
-        self._hooks.after_step(self._physics_proxy, self._random_state)
-        # The updater counts physics steps and schedules each observation for the last
-        # one: tick it once per substep; only the final tick reads the observables.
-        for _ in range(self._n_sub_steps):
-            self._observation_updater.update()
-        reward = self._task.get_reward(self._physics_proxy)
-        discount = self._task.get_discount(self._physics_proxy)
-        obs = self._observation_updater.get_observation()
-        if self._task.should_terminate_episode(self._physics_proxy):
+        self._hooks.before_step(physics, action, self._random_state)
+        try:
+            self._step_physics()
+            divergent = False
+        except control.PhysicsError as error:
+            if self._raise_exception_on_physics_error:
+                raise
+            logging.warning(error)
+            divergent = True
+        self._hooks.after_step(physics, self._random_state)
+        obs = self._observation_type([(name, read() if fresh else np.array(read()))
+                                      for name, read, fresh in plain])
+        if divergent:
+            self._reset_next_step = True
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, obs)
+        reward = self._task.get_reward(physics)
+        discount = self._task.get_discount(physics)
+        if (self._task.should_terminate_episode(physics)
+                or self._mj_data.time >= self._time_limit):
             self._reset_next_step = True
             return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)
         return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)

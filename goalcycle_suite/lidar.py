@@ -15,7 +15,9 @@ that, goals (w/8 + 2 m across) would hide a player trailing another, who keeps e
 the goals it has just left, most of the time (benchmarks/coplayer_visibility.py).
 
 Cost: one `mj_multiRay` against obstacles, goals and avatars (and a flat terrain's
-plane), and a second one, with the goals left out, for the rays that met a goal. A
+plane), and a second one, with the goals left out, for the rays that met a goal and
+pass within the bounding sphere of some co-player's geom (only those can meet one;
+with none there is no second cast). A
 heightfield is left out of those calls, because MuJoCo tests every cell for a ray that
 starts inside its bounding box (milliseconds per batch); a compiled grid walk over the
 same triangles replaces it and agrees with `mujoco.mj_ray` (tests/test_lidar.py).
@@ -190,17 +192,71 @@ def _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out):
 
 
 @numba.njit(cache=True)
-def _goal_rays(geomid, dist, terrain_dist, geom_class, rays):
-    """Writes into `rays` the indices of the rays whose first hit is a goal; returns how many."""
+def _rotate(local, c, s, world):
+    """world = local turned by yaw (c = cos yaw, s = sin yaw) about z."""
+    for i in range(local.shape[0]):
+        world[i, 0] = c * local[i, 0] - s * local[i, 1]
+        world[i, 1] = s * local[i, 0] + c * local[i, 1]
+        world[i, 2] = local[i, 2]
+
+
+# Slack on the bounding spheres of the culling test below, far above rounding errors.
+_CULL_SLACK = 1e-6
+
+
+@numba.njit(cache=True)
+def _may_meet_an_avatar(origin, dx, dy, dz, avatar_geoms, avatar_bodies, exclude_body,
+                        geom_xpos, geom_rbound):
+    """False only when the ray from `origin` along unit (dx, dy, dz) passes outside the
+    bounding sphere of every avatar geom not on `exclude_body` (so it cannot hit one)."""
+    for k in range(avatar_geoms.shape[0]):
+        if avatar_bodies[k] == exclude_body:
+            continue
+        g = avatar_geoms[k]
+        r = geom_rbound[g] + _CULL_SLACK
+        vx = geom_xpos[g, 0] - origin[0]
+        vy = geom_xpos[g, 1] - origin[1]
+        vz = geom_xpos[g, 2] - origin[2]
+        t = vx * dx + vy * dy + vz * dz
+        v2 = vx * vx + vy * vy + vz * vz
+        if v2 <= r * r:
+            return True  # the ray starts inside the sphere
+        if t > 0.0 and v2 - t * t <= r * r:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _goal_rays(geomid, dist, terrain_dist, geom_class, world_dirs, origin, avatar_geoms,
+               avatar_bodies, exclude_body, geom_xpos, geom_rbound, rays, rays_dirs):
+    """Writes into `rays` the indices of the rays whose first hit is a goal and that may
+    meet a co-player's avatar beyond it, and their directions into `rays_dirs`; returns
+    how many. (A ray that passes outside every avatar's bounding sphere would report the
+    goal whatever the second cast found: it is not cast again.)"""
     n = 0
     for i in range(geomid.shape[0]):
         g = geomid[i]
         if g >= 0 and geom_class[g] == CLASS_GOAL:
             td = terrain_dist[i]
-            if td < 0.0 or td >= dist[i]:
+            if (td < 0.0 or td >= dist[i]) and _may_meet_an_avatar(
+                    origin, world_dirs[i, 0], world_dirs[i, 1], world_dirs[i, 2], avatar_geoms,
+                    avatar_bodies, exclude_body, geom_xpos, geom_rbound):
                 rays[n] = i
+                rays_dirs[n, 0] = world_dirs[i, 0]
+                rays_dirs[n, 1] = world_dirs[i, 1]
+                rays_dirs[n, 2] = world_dirs[i, 2]
                 n += 1
     return n
+
+
+@numba.njit(cache=True)
+def _swap_groups(groups, ids, values):
+    """Exchanges groups[ids] and values (hides the goals for a cast, then restores them)."""
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        old = groups[g]
+        groups[g] = values[k]
+        values[k] = old
 
 
 @numba.njit(cache=True)
@@ -237,7 +293,11 @@ class Lidar:
         self._world_dirs = np.empty_like(self._local_dirs)
         self._geom_class = avatar_parts(model, geom_class)
         self._goal_ids = np.flatnonzero(self._geom_class == CLASS_GOAL)
+        self._avatar_geoms = np.flatnonzero(self._geom_class == CLASS_AVATAR)
+        self._avatar_bodies = np.asarray(model.geom_bodyid)[self._avatar_geoms].astype(np.int64)
+        self._goal_groups = np.full(len(self._goal_ids), GROUP_HIDDEN, dtype=model.geom_group.dtype)
         self._rays = np.empty(NUM_RAYS, dtype=np.int64)  # the second cast's rays
+        self._rays_n = 0
         self._rays_dirs = np.empty((NUM_RAYS, 3))
         self._rays_geomid = np.empty(NUM_RAYS, dtype=np.int32)
         self._rays_dist = np.empty(NUM_RAYS)
@@ -276,37 +336,40 @@ class Lidar:
     def cast(self, model, data, origin: np.ndarray, yaw: float, exclude_body: int,
              out: np.ndarray) -> None:
         """Writes the (196, 9) reading into `out` (float32)."""
-        c, s = np.cos(yaw), np.sin(yaw)
-        local = self._local_dirs
         world = self._world_dirs
-        world[:, 0] = c * local[:, 0] - s * local[:, 1]
-        world[:, 1] = s * local[:, 0] + c * local[:, 1]
-        world[:, 2] = local[:, 2]
+        # numpy's cos and sin (not libm's through numba): the same bits on every machine
+        # as the directions have always had.
+        _rotate(self._local_dirs, np.cos(yaw), np.sin(yaw), world)
+        geomid, dist, terrain_dist = self._geomid, self._dist, self._terrain_dist
         mujoco.mj_multiRay(model, data, origin, world.ravel(), self._groups, 1, exclude_body,
-                           self._geomid, self._dist, None, NUM_RAYS, dims.VIEW_DISTANCE)
+                           geomid, dist, None, NUM_RAYS, dims.VIEW_DISTANCE)
         if self._heights is not None:
             terrain_distances(origin, world, self._heights, self._x0, self._y0, self._cell,
                               self._cell_max, self._hmin, self._hmax, dims.VIEW_DISTANCE,
-                              self._terrain_dist)
-        self._see_avatars_through_goals(model, data, origin, exclude_body)
-        _assemble(self._geomid, self._dist, self._terrain_dist, self._geom_class, self.geom_rgb,
+                              terrain_dist)
+        if self._see_avatars_through_goals(model, data, origin, exclude_body):
+            _avatars_through_goals(self._rays, self._rays_n, self._rays_geomid, self._rays_dist,
+                                   terrain_dist, self._geom_class, geomid, dist)
+        _assemble(geomid, dist, terrain_dist, self._geom_class, self.geom_rgb,
                   dims.VIEW_DISTANCE, out)
 
-    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> None:
-        n = _goal_rays(self._geomid, self._dist, self._terrain_dist, self._geom_class, self._rays)
+    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> int:
+        """Casts the rays whose first hit is a goal again without the goals (into the
+        `_rays_*` buffers); returns how many there are."""
+        n = _goal_rays(self._geomid, self._dist, self._terrain_dist, self._geom_class,
+                       self._world_dirs, origin, self._avatar_geoms, self._avatar_bodies,
+                       exclude_body, data.geom_xpos, model.geom_rbound, self._rays,
+                       self._rays_dirs)
+        self._rays_n = n
         if n == 0:
-            return
-        rays = self._rays[:n]
-        dirs = self._rays_dirs[:n]
-        np.take(self._world_dirs, rays, axis=0, out=dirs)
-        geomid, dist = self._rays_geomid[:n], self._rays_dist[:n]
+            return 0
         groups = model.geom_group
-        saved = groups[self._goal_ids].copy()
-        groups[self._goal_ids] = GROUP_HIDDEN  # for this cast only
+        swap = self._goal_groups  # GROUP_HIDDEN for every goal between casts
+        _swap_groups(groups, self._goal_ids, swap)  # hidden for this cast only
         try:
-            mujoco.mj_multiRay(model, data, origin, dirs.ravel(), self._groups, 1, exclude_body,
-                               geomid, dist, None, n, dims.VIEW_DISTANCE)
+            mujoco.mj_multiRay(model, data, origin, self._rays_dirs[:n].ravel(), self._groups, 1,
+                               exclude_body, self._rays_geomid[:n], self._rays_dist[:n], None, n,
+                               dims.VIEW_DISTANCE)
         finally:
-            groups[self._goal_ids] = saved
-        _avatars_through_goals(rays, n, geomid, dist, self._terrain_dist, self._geom_class,
-                               self._geomid, self._dist)
+            _swap_groups(groups, self._goal_ids, swap)
+        return n

@@ -45,3 +45,27 @@ class Snapshot:
     step: int
     players: tuple[PlayerSnapshot, ...]
     layout: Any = dataclasses.field(default=None, repr=False, compare=False)
+
+
+def _filler(cls):
+    """A constructor of the frozen dataclass `cls` taking every field by position.
+
+    It makes the instance `cls(*values)` makes (these classes run nothing after their
+    fields are set) by filling its `__dict__` at once instead of one `object.__setattr__`
+    per field: the task builds a snapshot every step, and those calls were a tenth of
+    what the step's Python cost.
+    """
+    names = tuple(field.name for field in dataclasses.fields(cls))
+    assert not hasattr(cls, "__post_init__") and not hasattr(cls, "__slots__")
+    new = object.__new__
+
+    def make(*values):
+        instance = new(cls)
+        instance.__dict__.update(zip(names, values))
+        return instance
+
+    return make
+
+
+make_player_snapshot = _filler(PlayerSnapshot)
+make_snapshot = _filler(Snapshot)

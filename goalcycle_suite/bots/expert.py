@@ -71,7 +71,7 @@ class Navigator:
         if step < self._unstick_until:
             return self._unstick_action.copy()
         exempt = me.last_goal
-        distance = self.planner.distance_to_go(target, me.position, exempt)
+        distance, waypoint = self.planner.distance_and_waypoint(target, me.position, exempt)
         if distance < self._progress_distance - _STUCK_PROGRESS:
             self._progress_distance, self._progress_step = distance, step
         elif step - self._progress_step > _STUCK_WINDOW:
@@ -81,7 +81,6 @@ class Navigator:
             self._unstick_until = step + _UNSTICK_STEPS
             self._progress_distance, self._progress_step = np.inf, step + _UNSTICK_STEPS
             return self._unstick_action.copy()
-        waypoint = self.planner.waypoint(target, me.position, exempt)
         if waypoint is None or distance < 1.0:
             waypoint = snapshot.goal_positions[target, :2]
         action = steer_towards(me.position, me.yaw, waypoint, self._speed_fraction)

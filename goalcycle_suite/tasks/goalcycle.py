@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 import os
 
 from typing import Sequence
@@ -21,10 +22,12 @@ from goalcycle_suite.avatar import (
     set_visible)
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
-from goalcycle_suite.lidar import Lidar
+from goalcycle_suite.lidar import NUM_RAYS, Lidar
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.snapshot import PlayerSnapshot, Snapshot, read_only
+from goalcycle_suite.snapshot import Snapshot, make_player_snapshot, make_snapshot, read_only
 from goalcycle_suite.tasks import dropout, game, geometry
+
+_TAU = 2 * np.pi
 
 ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
 
@@ -34,11 +37,12 @@ def validate_action(action) -> np.ndarray:
     array = np.asarray(action, dtype=np.float64)
     if array.shape != (5,):
         raise ValueError(f"action has shape {array.shape}; expected (5,) in [-1, 1]")
-    finite = np.isfinite(array)
-    if not finite.all():
+    clipped = np.empty(5)
+    if not geometry.clip_action(array, clipped):
+        finite = np.isfinite(array)
         bad = [f"action[{i}] ({ACTION_NAMES[i]})={array[i]}" for i in np.flatnonzero(~finite)]
         raise ValueError(f"non-finite action entries: {', '.join(bad)}; expected values in [-1, 1]")
-    return np.clip(array, -1.0, 1.0)
+    return clipped
 
 
 def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
@@ -111,8 +115,6 @@ class GoalCycleTask(composer.Task):
             self._fixed_seed = tuple(int(x) for x in trajectory.episode_seed)
             self._fixed_layout = sample_layout(
                 params, np.random.default_rng(list(self._fixed_seed)), self.num_players)
-        self._lidar_buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
-                                      dtype=np.float32)
         self._task_observables = {
             # LIDAR is the agent's input.
             "lidar": observable.Generic(self._observe_lidar),
@@ -140,6 +142,10 @@ class GoalCycleTask(composer.Task):
     @property
     def task_observables(self):
         return self._task_observables
+
+    # Task observables whose callables return a new ndarray at every call, which an
+    # environment may hand out without copying (goalcycle_suite.environment).
+    fresh_observables = frozenset({"lidar", "avatar"})
 
     @property
     def num_players(self) -> int:
@@ -175,6 +181,8 @@ class GoalCycleTask(composer.Task):
         # Per-player qpos addresses of (x, y, z) and yaw, for vectorised reads.
         self._xyz_adr = np.stack([h.qpos[:3] for h in self._handles])
         self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
+        self._focal_yaw = int(self._yaw_adr[0])
+        self._focal_body = self._handles[0].body_id
         self._states = [AvatarState() for _ in self._avatars]
         self._kinematic: list[int] = []
         self._avatar_obs = np.zeros(3, dtype=np.float32)
@@ -230,6 +238,10 @@ class GoalCycleTask(composer.Task):
         self._goal_r2 = layout.goal_radius ** 2
         self._goal_positions_ro = read_only(layout.goal_positions)
         self._goal_colors_ro = read_only(layout.goal_colors)
+        # The snapshot's fields that hold for the whole episode, in the record's order.
+        self._episode_record = (self._goal_positions_ro, self._goal_colors_ro,
+                                layout.goal_radius, layout.orders, layout.crossings,
+                                self._params.world_size)
         self._dropout = dropout.make_schedule(self._params, rng)
         coplayer_visible = self._dropout.initial_visible()
         self._set_coplayers_visible(model, coplayer_visible)
@@ -245,14 +257,17 @@ class GoalCycleTask(composer.Task):
     def before_step(self, physics, action, random_state):
         action = validate_action(action)
         model, data = physics.model.ptr, physics.data.ptr
-        actions = [action]
-        if self._coplayers:
+        if not self._coplayers:
+            apply_action(model, data, self._handles[0], self._states[0], action)
+        else:
+            # Every player acts on the same state: all actions are chosen and validated
+            # before any is applied.
             snapshot = self.snapshot(physics)
-            actions += [None if c.kinematic else validate_action(c.act(snapshot, i))
-                        for i, c in enumerate(self._coplayers, start=1)]
-        for h, state, a in zip(self._handles, self._states, actions):
-            if a is not None:
-                apply_action(model, data, h, state, a)
+            actions = [action] + [None if c.kinematic else validate_action(c.act(snapshot, i))
+                                  for i, c in enumerate(self._coplayers, start=1)]
+            for h, state, a in zip(self._handles, self._states, actions):
+                if a is not None:
+                    apply_action(model, data, h, state, a)
         self._state_version += 1
 
     def after_step(self, physics, random_state):
@@ -262,12 +277,17 @@ class GoalCycleTask(composer.Task):
             self._place_kinematic(physics)
         # Geom poses for the sensors: mj_step leaves them one substep behind qpos.
         mujoco.mj_kinematics(model, data)
-        self._focal_reward = self._score_goal_entries(data.qpos[self._xyz_adr])
         if self._coplayers:
             visible = self._dropout.next_visible(self._step_count)
             if visible != self._states[1].visible:
                 self._set_coplayers_visible(model, visible)
-        self._update_avatar_sensor(data)
+        # Goal entries and the AVATAR sensor (after the visibility it reports) in one call.
+        self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
+        current = self._containing
+        entries = geometry.entries_and_sensor(
+            data.qpos, self._xyz_adr, self._goal_xyz, self._goal_r2, self._inside, current,
+            self._avatar_seen, self._yaw_adr[0], self._avatar_obs)
+        self._focal_reward = self._score_goal_entries(current, entries)
         self._state_version += 1
 
     def get_reward(self, physics):
@@ -281,17 +301,18 @@ class GoalCycleTask(composer.Task):
 
     # ---- game -------------------------------------------------------------------------
 
-    def _score_goal_entries(self, positions: np.ndarray) -> float:
-        """Rewards every player whose centre crossed into a goal this step."""
-        current = self._containing
-        geometry.goals_containing(positions, self._goal_xyz, self._goal_r2, current)
+    def _score_goal_entries(self, current: np.ndarray, entries: int) -> float:
+        """Rewards every player whose centre crossed into a goal this step: `current` holds
+        each player's goal (-1 for none, from geometry.goal_entries), `entries` how many
+        players entered one."""
         focal_reward = 0.0
-        for p in np.flatnonzero((current >= 0) & (current != self._inside)):
-            reward, self._game_states[p] = game.enter_goal(
-                self._game_states[p], int(current[p]), self._layout.orders)
-            self._scores[p] += reward
-            if p == 0:
-                focal_reward = reward
+        if entries:
+            for p in np.flatnonzero((current >= 0) & (current != self._inside)):
+                reward, self._game_states[p] = game.enter_goal(
+                    self._game_states[p], int(current[p]), self._layout.orders)
+                self._scores[p] += reward
+                if p == 0:
+                    focal_reward = reward
         self._inside, self._containing = current, self._inside
         return focal_reward
 
@@ -320,20 +341,20 @@ class GoalCycleTask(composer.Task):
         return self._observe_lidar(physics)
 
     def _observe_lidar(self, physics):
-        h = self._handles[0]
         data = physics.data.ptr
-        origin = data.qpos[h.qpos[:3]]
-        self._lidar.cast(physics.model.ptr, data, origin, data.qpos[h.qpos[3]], h.body_id,
-                         self._lidar_buffer)
-        return self._lidar_buffer.reshape(dims.LIDAR_ROWS, dims.LIDAR_COLS,
-                                          dims.LIDAR_CHANNELS).copy()
+        qpos = data.qpos
+        reading = np.empty((dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
+                           dtype=np.float32)  # every entry is written
+        self._lidar.cast(physics.model.ptr, data, qpos[self._xyz_adr[0]], qpos[self._focal_yaw],
+                         self._focal_body, reading.reshape(NUM_RAYS, dims.LIDAR_CHANNELS))
+        return reading
 
     def _update_avatar_sensor(self, data) -> None:
         """The AVATAR sensor, read once per step by both of its observables."""
         self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
         if self._avatar_seen:
-            geometry.nearest_egocentric(data.qpos[self._xyz_adr], data.qpos[self._yaw_adr[0]],
-                                        self._avatar_obs)
+            geometry.nearest_egocentric_in(data.qpos, self._xyz_adr, self._yaw_adr[0],
+                                           self._avatar_obs)
         else:
             self._avatar_obs[:] = 0.0
 
@@ -360,17 +381,20 @@ class GoalCycleTask(composer.Task):
         key = (self._state_version, qpos.tobytes())
         if key == self._snapshot_key:
             return self._snapshot_cache
-        players = tuple(
-            PlayerSnapshot(position=read_only(qpos[h.qpos[:3]]),
-                           yaw=float((qpos[h.qpos[3]] + np.pi) % (2 * np.pi) - np.pi),
-                           score=float(self._scores[i]), visible=bool(state.visible),
-                           last_goal=self._game_states[i].last_goal, crouched=state.crouched)
-            for i, (h, state) in enumerate(zip(self._handles, self._states)))
-        layout = self._layout
-        self._snapshot_cache = Snapshot(
-            goal_positions=self._goal_positions_ro, goal_colors=self._goal_colors_ro,
-            goal_radius=layout.goal_radius, orders=layout.orders, crossings=layout.crossings,
-            world_size=self._params.world_size, step=self._step_count, players=players,
-            layout=layout)
+        # One read-only copy of every player's position (each player's row is a view of
+        # it, never of live simulation memory) and every yaw wrapped to [-pi, pi) (Python
+        # floats follow the same IEEE operations as numpy's, remainder included).
+        positions = qpos[self._xyz_adr]
+        positions.setflags(write=False)
+        yaws = qpos[self._yaw_adr].tolist()
+        scores = self._scores.tolist()
+        game_states = self._game_states
+        players = []
+        for i, state in enumerate(self._states):
+            players.append(make_player_snapshot(
+                positions[i], (yaws[i] + math.pi) % _TAU - math.pi, scores[i],
+                bool(state.visible), game_states[i].last_goal, state.crouched))
+        self._snapshot_cache = make_snapshot(*self._episode_record, self._step_count,
+                                             tuple(players), self._layout)
         self._snapshot_key = key
         return self._snapshot_cache
