@@ -205,47 +205,43 @@ _CULL_SLACK = 1e-6
 
 
 @numba.njit(cache=True)
-def _may_meet_an_avatar(origin, dx, dy, dz, avatar_geoms, avatar_bodies, exclude_body,
-                        geom_xpos, geom_rbound):
-    """False only when the ray from `origin` along unit (dx, dy, dz) passes outside the
-    bounding sphere of every avatar geom not on `exclude_body` (so it cannot hit one)."""
-    for k in range(avatar_geoms.shape[0]):
-        if avatar_bodies[k] == exclude_body:
-            continue
-        g = avatar_geoms[k]
-        r = geom_rbound[g] + _CULL_SLACK
-        vx = geom_xpos[g, 0] - origin[0]
-        vy = geom_xpos[g, 1] - origin[1]
-        vz = geom_xpos[g, 2] - origin[2]
-        t = vx * dx + vy * dy + vz * dz
-        v2 = vx * vx + vy * vy + vz * vz
-        if v2 <= r * r:
-            return True  # the ray starts inside the sphere
-        if t > 0.0 and v2 - t * t <= r * r:
-            return True
-    return False
-
-
-@numba.njit(cache=True)
 def _goal_rays(geomid, dist, terrain_dist, geom_class, world_dirs, origin, avatar_geoms,
                avatar_bodies, exclude_body, geom_xpos, geom_rbound, rays, rays_dirs):
     """Writes into `rays` the indices of the rays whose first hit is a goal and that may
     meet a co-player's avatar beyond it, and their directions into `rays_dirs`; returns
-    how many. (A ray that passes outside every avatar's bounding sphere would report the
-    goal whatever the second cast found: it is not cast again.)"""
+    how many. A ray that passes outside the bounding sphere of every avatar geom not on
+    `exclude_body` cannot hit one, and would report the goal whatever a second cast
+    found: it is not cast again."""
     n = 0
     for i in range(geomid.shape[0]):
         g = geomid[i]
-        if g >= 0 and geom_class[g] == CLASS_GOAL:
-            td = terrain_dist[i]
-            if (td < 0.0 or td >= dist[i]) and _may_meet_an_avatar(
-                    origin, world_dirs[i, 0], world_dirs[i, 1], world_dirs[i, 2], avatar_geoms,
-                    avatar_bodies, exclude_body, geom_xpos, geom_rbound):
-                rays[n] = i
-                rays_dirs[n, 0] = world_dirs[i, 0]
-                rays_dirs[n, 1] = world_dirs[i, 1]
-                rays_dirs[n, 2] = world_dirs[i, 2]
-                n += 1
+        if g < 0 or geom_class[g] != CLASS_GOAL:
+            continue
+        td = terrain_dist[i]
+        if not (td < 0.0 or td >= dist[i]):
+            continue
+        dx, dy, dz = world_dirs[i, 0], world_dirs[i, 1], world_dirs[i, 2]
+        may_meet = False
+        for k in range(avatar_geoms.shape[0]):
+            if avatar_bodies[k] == exclude_body:
+                continue
+            a = avatar_geoms[k]
+            r = geom_rbound[a] + _CULL_SLACK
+            vx = geom_xpos[a, 0] - origin[0]
+            vy = geom_xpos[a, 1] - origin[1]
+            vz = geom_xpos[a, 2] - origin[2]
+            t = vx * dx + vy * dy + vz * dz
+            v2 = vx * vx + vy * vy + vz * vz
+            # Starts inside the sphere, or passes it ahead within its radius.
+            if v2 <= r * r or (t > 0.0 and v2 - t * t <= r * r):
+                may_meet = True
+                break
+        if may_meet:
+            rays[n] = i
+            rays_dirs[n, 0] = dx
+            rays_dirs[n, 1] = dy
+            rays_dirs[n, 2] = dz
+            n += 1
     return n
 
 
@@ -271,6 +267,24 @@ def _avatars_through_goals(rays, n, geomid_b, dist_b, terrain_dist, geom_class, 
             if td < 0.0 or dist_b[k] < td:
                 geomid[i] = g
                 dist[i] = dist_b[k]
+
+
+@numba.njit(cache=True)
+def _assemble_and_select(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out,
+                         world_dirs, origin, avatar_geoms, avatar_bodies, exclude_body,
+                         geom_xpos, geom_rbound, rays, rays_dirs):
+    """_assemble, then _goal_rays (the rays to cast again), in one call."""
+    _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out)
+    return _goal_rays(geomid, dist, terrain_dist, geom_class, world_dirs, origin, avatar_geoms,
+                      avatar_bodies, exclude_body, geom_xpos, geom_rbound, rays, rays_dirs)
+
+
+@numba.njit(cache=True)
+def _reassemble_through_goals(rays, n, geomid_b, dist_b, terrain_dist, geom_class, geomid,
+                              dist, geom_rgb, view, out):
+    """_avatars_through_goals, then `out` assembled anew."""
+    _avatars_through_goals(rays, n, geomid_b, dist_b, terrain_dist, geom_class, geomid, dist)
+    _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out)
 
 
 def avatar_parts(model, geom_class: np.ndarray) -> np.ndarray:
@@ -347,22 +361,22 @@ class Lidar:
             terrain_distances(origin, world, self._heights, self._x0, self._y0, self._cell,
                               self._cell_max, self._hmin, self._hmax, dims.VIEW_DISTANCE,
                               terrain_dist)
-        if self._see_avatars_through_goals(model, data, origin, exclude_body):
-            _avatars_through_goals(self._rays, self._rays_n, self._rays_geomid, self._rays_dist,
-                                   terrain_dist, self._geom_class, geomid, dist)
-        _assemble(geomid, dist, terrain_dist, self._geom_class, self.geom_rgb,
-                  dims.VIEW_DISTANCE, out)
-
-    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> int:
-        """Casts the rays whose first hit is a goal again without the goals (into the
-        `_rays_*` buffers); returns how many there are."""
-        n = _goal_rays(self._geomid, self._dist, self._terrain_dist, self._geom_class,
-                       self._world_dirs, origin, self._avatar_geoms, self._avatar_bodies,
-                       exclude_body, data.geom_xpos, model.geom_rbound, self._rays,
-                       self._rays_dirs)
+        n = _assemble_and_select(geomid, dist, terrain_dist, self._geom_class, self.geom_rgb,
+                                 dims.VIEW_DISTANCE, out, world, origin, self._avatar_geoms,
+                                 self._avatar_bodies, exclude_body, data.geom_xpos,
+                                 model.geom_rbound, self._rays, self._rays_dirs)
         self._rays_n = n
-        if n == 0:
-            return 0
+        if n:
+            self._see_avatars_through_goals(model, data, origin, exclude_body)
+            _reassemble_through_goals(self._rays, n, self._rays_geomid, self._rays_dist,
+                                      terrain_dist, self._geom_class, geomid, dist,
+                                      self.geom_rgb, dims.VIEW_DISTANCE, out)
+
+    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> None:
+        """Casts the `_rays_n` rays selected in `_rays` (their first hit is a goal, and
+        they may meet a co-player beyond it) again without the goals, into the `_rays_*`
+        buffers."""
+        n = self._rays_n
         groups = model.geom_group
         swap = self._goal_groups  # GROUP_HIDDEN for every goal between casts
         _swap_groups(groups, self._goal_ids, swap)  # hidden for this cast only
@@ -372,4 +386,3 @@ class Lidar:
                                dims.VIEW_DISTANCE)
         finally:
             _swap_groups(groups, self._goal_ids, swap)
-        return n
