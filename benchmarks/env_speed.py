@@ -21,8 +21,10 @@ What raw leaves out: our LIDAR casts the rays that meet a goal a second time, wi
 the goals, when they may meet a co-player behind it (goalcycle_suite.lidar); raw casts
 once. The "re-cast" column is what that second cast costs in our step (timed around it
 in another copy of the environment: microseconds per step, and the share of raw's
-step). In flat five_goals it is about 5 us, a tenth of raw's step (so ours against
-raw plus a re-cast is about 0.2 lower than the ratio); in complex_five_goals about 1%.
+step). Only rays that may meet a co-player are cast again, and the second cast costs
+about 2 us per flat five_goals step, 5% of raw's step (so ours against raw plus the
+re-cast would read about 0.1 lower); 1.3 us and 0% in complex_five_goals. Before that
+culling every goal ray was cast again: 13-16 us, 30% of raw's flat step.
 """
 
 from __future__ import annotations
