@@ -159,6 +159,7 @@ def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
     assert final_checkpoint(logdir)[3]["env_steps"] == 4500
 
 
+@pytest.mark.slow  # training in a subprocess
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     logdir = tmp_path / "interrupted"
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": CACHE,

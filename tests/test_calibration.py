@@ -1,6 +1,7 @@
 """Speed calibration: expert play enters about 20 goals per episode (the paper: 20.4 +- 2)."""
 
 import numpy as np
+import pytest
 
 from goalcycle_suite import suite
 from goalcycle_suite.coplayers import PrivilegedActor, StraightLineExpert
@@ -19,6 +20,7 @@ def expert_score(seed: int) -> tuple[float, int]:
     return env.task.snapshot(env.physics).players[0].score, mistakes
 
 
+@pytest.mark.slow  # calibration episodes
 def test_straight_line_expert_scores_about_twenty_in_a_flat_32m_four_goal_world():
     results = [expert_score(seed) for seed in range(8)]
     scores = np.array([s for s, _ in results])

@@ -27,6 +27,8 @@ import pytest
 ray = pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")  # which processes listen where
 
+pytestmark = pytest.mark.slow  # Ray clusters and subprocess runs: CI runs them, `-m "not slow"` skips
+
 import jax
 from jax_cache import compilation_cache_dir
 

@@ -160,6 +160,7 @@ def display(monkeypatch):
         server.wait(timeout=10)
 
 
+@pytest.mark.slow  # the Xvfb window
 def test_glfw_window_draws_both_views(tmp_path, display):
     import mujoco
     env = suite.load("goalcycle", "four_goals", task_kwargs={"random": 1, "episode_length": 10})
