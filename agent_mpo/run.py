@@ -235,7 +235,7 @@ def _report_if_stuck(seconds: float) -> None:
         pass
 
 
-def _stop_on_sigterm() -> None:
+def stop_on_sigterm() -> None:
     """`kill` (SIGTERM) stops a run as Ctrl-C does, with a final checkpoint."""
     def handler(signum, frame):
         raise KeyboardInterrupt
@@ -271,7 +271,7 @@ def prepare_logdir(config: MPOConfig, logdir: str) -> MPOConfig:
 def main(argv=None) -> int:
     args = parse_args(argv)
     apply_xla_flags()  # before the first JAX computation of this process
-    _stop_on_sigterm()
+    stop_on_sigterm()
     config = resolve_config(args)
     if args.distributed == "ray":
         from agent_mpo.distributed import train_distributed

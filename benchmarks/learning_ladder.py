@@ -116,8 +116,10 @@ def main(argv=None) -> int:
     if args.steps < 1 or args.eval_seeds < 1:
         parser.error(f"--steps={args.steps} and --eval-seeds={args.eval_seeds} must be >= 1")
     from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
+    from agent_mpo.run import stop_on_sigterm
     apply_xla_flags()
     limit_blas_threads()
+    stop_on_sigterm()  # `kill` stops a stage's training with a checkpoint, as Ctrl-C does
     results = []
     for stage in stages:
         logdir = os.path.join(args.logdir, stage)

@@ -85,6 +85,7 @@ def main(argv=None) -> int:
     from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
     apply_xla_flags()
     limit_blas_threads()
+    run.stop_on_sigterm()  # `kill` stops the training with a checkpoint, then it evaluates
     config = run.prepare_logdir(get_config("cpu"), args.logdir)
     if not args.eval_only:
         run.train_embedded(config, args.logdir, args.steps, seed=args.seed, log_every=30.0,
