@@ -25,19 +25,21 @@ import json
 import os
 import sys
 
-import dm_env
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from goalcycle_suite.wrappers import EnvironmentWrapper  # noqa: E402
+
 SHAPING = 0.3  # reward per metre closed on the expert
 
 
-class ShapedTowardsExpert(dm_env.Environment):
+class ShapedTowardsExpert(EnvironmentWrapper):
     """A training world whose reward also pays for closing in on the visible co-player."""
 
     def __init__(self, env, gamma: float, scale: float = SHAPING):
-        self._env, self._gamma, self._scale = env, gamma, scale
+        super().__init__(env)
+        self._gamma, self._scale = gamma, scale
         self._potential = None
 
     def _phi(self, observation):
@@ -58,15 +60,6 @@ class ShapedTowardsExpert(dm_env.Environment):
             bonus = self._scale * (self._gamma * potential - self._potential)
         self._potential = potential
         return timestep._replace(reward=float(timestep.reward or 0.0) + bonus)
-
-    def observation_spec(self):
-        return self._env.observation_spec()
-
-    def action_spec(self):
-        return self._env.action_spec()
-
-    def close(self):
-        self._env.close()
 
 
 def main(argv=None) -> int:
