@@ -23,11 +23,8 @@ import jax
 import numpy as np
 from dm_env import specs
 
-from agent_mpo.actor import Actor
+import learning_loop
 from agent_mpo.config import get_config
-from agent_mpo.learner import Learner, init_state
-from agent_mpo.networks import Networks
-from agent_mpo.replay import SequenceAdder, SequenceReplay
 from jax_cache import compilation_cache_dir
 
 jax.config.update("jax_platform_name", "cpu")
@@ -80,31 +77,8 @@ class Bandit(dm_env.Environment):
 
 
 def train(seed: int, env_steps: int):
-    config = get_config("smoke")
-    networks = Networks(config, 5)
-    replay = SequenceReplay(config.replay_capacity, config.unroll_length, config.core_size,
-                            seed=seed)
-    state = jax.jit(init_state, static_argnums=0)(networks, jax.random.PRNGKey(seed))
-    learner = Learner(networks, replay, state=state)
-    actor = Actor(networks, learner.get_variables, adder=SequenceAdder(replay), seed=seed)
-    env = Bandit(seed)
-    returns, steps = [], 0
-    while steps < env_steps:
-        timestep = env.reset()
-        actor.observe_first(timestep)
-        total = 0.0
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, timestep)
-            total += timestep.reward
-            steps += 1
-            if len(replay) >= config.min_replay_size:
-                learner.step()
-                learner.publish()
-                actor.update()
-        returns.append(total)
-    return np.asarray(returns), learner
+    returns, _, learner = learning_loop.train(get_config("smoke"), Bandit(seed), seed, env_steps)
+    return returns, learner
 
 
 def test_return_rises_past_threshold_on_a_tiny_continuous_task():

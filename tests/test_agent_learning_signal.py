@@ -24,9 +24,9 @@ from dm_env import specs
 
 from agent_mpo.actor import Actor
 from agent_mpo.config import get_config
-from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
-from agent_mpo.replay import make_adder, make_replay
+from agent_mpo.replay import make_adder
+import learning_loop
 from jax_cache import compilation_cache_dir
 
 jax.config.update("jax_platform_name", "cpu")
@@ -95,30 +95,7 @@ def corridor_config(**changes):
 
 
 def train(config, seed: int, env_steps: int, env=None):
-    networks = Networks(config, 5)
-    replay = make_replay(config, seed)
-    state = jax.jit(init_state, static_argnums=0)(networks, jax.random.PRNGKey(seed))
-    learner = Learner(networks, replay, state=state)
-    actor = Actor(networks, learner.get_variables, adder=make_adder(replay, config), seed=seed)
-    env = env or Corridor(seed)
-    returns, saturation, steps = [], [], 0
-    while steps < env_steps:
-        timestep = env.reset()
-        actor.observe_first(timestep)
-        total = 0.0
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, timestep)
-            total += timestep.reward
-            steps += 1
-            if len(replay) >= config.min_replay_size:
-                learner.step()
-                learner.publish()
-                actor.update()
-                saturation.append(float(learner.last_metrics["saturation/forward"]))
-        returns.append(total)
-    return np.asarray(returns), np.asarray(saturation), learner
+    return learning_loop.train(config, env or Corridor(seed), seed, env_steps)
 
 
 class Throttle(Corridor):

@@ -18,15 +18,9 @@ from goalcycle_suite import lidar, suite
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
 import scenes
+from scenes import (AVATAR, COLS, FAR_GOALS, GOAL, HORIZONTAL, R, ROWS, STAND_Z, TERRAIN,
+                    VERTICAL, VIEW, W, ray_silhouette)
 
-W = 16.0
-R = dims.AVATAR_RADIUS
-STAND_Z = R + 0.02
-VIEW = dims.VIEW_DISTANCE
-ROWS, COLS = dims.LIDAR_ROWS, dims.LIDAR_COLS
-VERTICAL, HORIZONTAL, GOAL, AVATAR, TERRAIN = range(5)
-FAR_GOALS = np.array([[-5.0, -5.0, 1000.0], [5.0, -5.0, 1000.0],
-                      [5.0, 5.0, 1000.0], [-5.0, 5.0, 1000.0]])
 ONLY_TERRAIN_GROUP = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
 NUDGES = [np.zeros(3)] + [1e-9 * np.array(v, dtype=float)
                           for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
@@ -64,26 +58,6 @@ def ray_sphere(origin, direction, centre, radius) -> float:
     return b - np.sqrt(disc) if disc >= 0 else np.nan
 
 
-def ray_silhouette(origin, direction, centre) -> float:
-    """Distance along a unit ray to the side or top/bottom of an avatar's silhouette, the
-    vertical cylinder centred on `centre` that the LIDAR sees (nan when it misses)."""
-    radius, half = dims.SILHOUETTE_RADIUS, dims.SILHOUETTE_HALF_HEIGHT
-    oc = np.asarray(origin, dtype=float) - centre
-    hits = []
-    a = direction[:2] @ direction[:2]
-    if a > 0:  # the side
-        b = oc[:2] @ direction[:2]
-        disc = b * b - a * (oc[:2] @ oc[:2] - radius * radius)
-        if disc >= 0:
-            t = (-b - np.sqrt(disc)) / a
-            if t >= 0 and abs(oc[2] + t * direction[2]) <= half:
-                hits.append(t)
-    if direction[2] != 0:  # the caps
-        for z in (half, -half):
-            t = (z - oc[2]) / direction[2]
-            if t >= 0 and np.hypot(*(oc[:2] + t * direction[:2])) <= radius:
-                hits.append(t)
-    return min(hits) if hits else np.nan
 
 
 def heading(yaw: float) -> np.ndarray:

@@ -24,15 +24,9 @@ from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.tasks import goalcycle
 import scenes
+from scenes import (AVATAR, COLS, FAR_GOALS, GOAL, R, ROWS, STAND_Z, TERRAIN, VIEW, W,
+                    ray_silhouette)
 
-W = 16.0
-R = dims.AVATAR_RADIUS
-STAND_Z = R + 0.02
-VIEW = dims.VIEW_DISTANCE
-ROWS, COLS = dims.LIDAR_ROWS, dims.LIDAR_COLS
-VERTICAL, HORIZONTAL, GOAL, AVATAR, TERRAIN = range(5)
-FAR_GOALS = np.array([[-5.0, -5.0, 1000.0], [5.0, -5.0, 1000.0],
-                      [5.0, 5.0, 1000.0], [-5.0, 5.0, 1000.0]])
 RUN = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
 # The agent's training setting.
 TRAINING = {"world_size": 16.0, "coplayer": "bot", "dropout": "no"}
@@ -94,25 +88,6 @@ def world_directions(yaw: float) -> np.ndarray:
                      local[:, 2]], axis=1)
 
 
-def ray_silhouette(origin, direction, centre, scale=1.0) -> float:
-    """Distance along a unit ray to the silhouette cylinder around `centre` (nan: a miss)."""
-    radius, half = dims.SILHOUETTE_RADIUS * scale, dims.SILHOUETTE_HALF_HEIGHT * scale
-    oc = np.asarray(origin, dtype=float) - centre
-    hits = []
-    a = direction[:2] @ direction[:2]
-    if a > 0:
-        b = oc[:2] @ direction[:2]
-        disc = b * b - a * (oc[:2] @ oc[:2] - radius * radius)
-        if disc >= 0:
-            t = (-b - np.sqrt(disc)) / a
-            if t >= 0 and abs(oc[2] + t * direction[2]) <= half:
-                hits.append(t)
-    if direction[2] != 0:
-        for z in (half, -half):
-            t = (z - oc[2]) / direction[2]
-            if t >= 0 and np.hypot(*(oc[:2] + t * direction[:2])) <= radius:
-                hits.append(t)
-    return min(hits) if hits else np.nan
 
 
 def expected_avatar_rays(origin, yaw, centre, scale=1.0) -> dict[int, float]:
