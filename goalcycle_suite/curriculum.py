@@ -42,14 +42,14 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from goalcycle_suite.params import _RANGES, TaskParams
+from goalcycle_suite.params import RANGES, TaskParams
 
 SIDES = ("low", "high")
 Boundary = tuple[str, str]
 
 # Only float fields: ADR samples continuous values, which an integer field would reject.
 _FLOAT_FIELDS = tuple(f.name for f in dataclasses.fields(TaskParams)
-                      if f.name in _RANGES and f.type in ("float", float))
+                      if f.name in RANGES and f.type in ("float", float))
 
 # Relative to the step: how close a computed boundary must be to a limit to snap onto it.
 _SNAP_TOLERANCE = 1e-9
@@ -95,7 +95,7 @@ class ADRParameter:
         owner = f"ADRParameter {self.name!r}"
         for field in ("minimum", "initial", "maximum", "step"):
             object.__setattr__(self, field, _check_number(owner, field, getattr(self, field)))
-        valid_low, valid_high = _RANGES[self.name]
+        valid_low, valid_high = RANGES[self.name]
         for field in ("minimum", "maximum"):
             value = getattr(self, field)
             if not valid_low <= value <= valid_high:

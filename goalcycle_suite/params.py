@@ -13,8 +13,9 @@ from typing import Any, Mapping
 COPLAYERS = ("bot", "none", "replay")
 DROPOUT_SCHEMES = ("no", "full", "half", "probabilistic")
 
-# Closed ranges of the numeric fields: (low, high). The paper's appendix bounds.
-_RANGES: dict[str, tuple[float, float]] = {
+# Closed ranges of the numeric fields: (low, high). The paper's appendix bounds (public:
+# the ADR curriculum reads them).
+RANGES: dict[str, tuple[float, float]] = {
     "world_size": (16.0, 37.0),
     "horizontal_obstacle_density": (0.0, 0.007),
     "vertical_obstacle_density": (0.0, 0.05),
@@ -78,7 +79,7 @@ class TaskParams:
     replay_player: int = 0
 
     def __post_init__(self) -> None:
-        for name, (low, high) in _RANGES.items():
+        for name, (low, high) in RANGES.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(

@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
-from goalcycle_suite.bots.planner import GoalPlanner, _clear_line
+from goalcycle_suite.bots.planner import GoalPlanner, clear_line
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.snapshot import Snapshot
 
@@ -205,7 +205,7 @@ class HumanlikeDemonstrator(CoPlayer):
         clear = self._planner._field(target, exempt)[1]  # built once per (target, exempt)
         r0, c0 = self._planner.cell_of(a)
         r1, c1 = self._planner.cell_of(b)
-        return bool(clear[r0, c0]) and bool(_clear_line(clear, r0, c0, r1, c1))
+        return bool(clear[r0, c0]) and bool(clear_line(clear, r0, c0, r1, c1))
 
     def _posture(self, me, velocity_xy: np.ndarray, step: int) -> float:
         """+1 to jump a lying log it runs at, -1 near a raised log, else 0."""

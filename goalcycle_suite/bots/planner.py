@@ -113,7 +113,7 @@ def _dijkstra(cell_cost, sources, neighbours, step_lengths):
 
 
 @numba.njit(cache=True)
-def _clear_line(clear, r0, c0, r1, c1):
+def clear_line(clear, r0, c0, r1, c1):
     """True when every cell the segment between two cell centres passes is clear."""
     n = 2 * max(abs(r1 - r0), abs(c1 - c0)) + 1
     for k in range(n + 1):
@@ -145,7 +145,7 @@ def _descend(dist, clear, row, col, min_steps, max_steps, neighbours):
         if best == dist[row, col]:
             break
         row, col = next_r, next_c
-        if step < min_steps or _clear_line(clear, start_r, start_c, row, col):
+        if step < min_steps or clear_line(clear, start_r, start_c, row, col):
             best_r, best_c = row, col
         else:
             break
