@@ -18,6 +18,7 @@ With domain randomisation of the task (MEDAL's switches, on 5-goal games):
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Any
 
 ABLATIONS = {
@@ -220,6 +221,47 @@ PRESETS: dict[str, MPOConfig] = {
                        task_overrides=(("world_size", 16.0), ("dropout", "probabilistic"),
                                        ("episode_length", 100))),
 }
+
+
+def parse_overrides(items: list[str], base: MPOConfig) -> dict[str, Any]:
+    """`["epsilon=0.1", "task.world_size=12"]` -> replace() arguments for `base`.
+
+    A value is read as JSON (numbers, true/false, lists for tuples), else as a string,
+    and must have the type of the field it sets; `task.<name>=<value>` sets one of the
+    task's parameters in `task_overrides` (goalcycle_suite.params.TaskParams checks it
+    when the task is built)."""
+    # preset, ablation and task have their own flags; task_overrides is set per parameter.
+    fields = {f.name for f in dataclasses.fields(MPOConfig)} - {
+        "preset", "ablation", "task", "task_overrides"}
+    changes: dict[str, Any] = {}
+    task = dict(base.task_overrides)
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        if key.startswith("task."):
+            task[key[len("task."):]] = value
+            continue
+        if key not in fields:
+            raise ValueError(f"--set {item!r}: {key!r} is not a configuration field; "
+                             f"allowed: {sorted(fields)} or task.<parameter>")
+        default = getattr(base, key)
+        if isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(default):
+            raise ValueError(f"--set {item!r}: {key} takes a {type(default).__name__} "
+                             f"(now {default!r}), not {value!r}")
+        changes[key] = value
+    if task != dict(base.task_overrides):
+        changes["task_overrides"] = tuple(task.items())
+    return changes
 
 
 def get_config(preset: str, ablation: str = "MEDAL", **overrides) -> MPOConfig:

@@ -39,7 +39,7 @@ from agent_mpo.acting_loop import TrainingWorld
 from agent_mpo.actor import Actor
 from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
 from agent_mpo.adr import Orchestrator
-from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config
+from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config, parse_overrides
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
 from agent_mpo.replay import RateLimiter, make_adder, make_replay
@@ -66,6 +66,11 @@ def parse_args(argv=None):
                              "loss), a '-' removes one; MEDAL-ADR trains with automatic domain "
                              "randomisation, MEDAL--DR uniform over ADR's ranges, MEDAL--- at "
                              "their end points (these three on five_goals by default)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="overrides one field of the preset's configuration (repeatable; "
+                             "e.g. --set epsilon=0.1 --set task.world_size=12); a resumed "
+                             "run keeps the configuration it was saved with")
     parser.add_argument("--checkpoint-every", type=float, default=300.0,
                         help="seconds between checkpoints")
     parser.add_argument("--log-every", type=float, default=10.0, help="seconds between log rows")
@@ -90,6 +95,11 @@ def parse_args(argv=None):
         parser.error(f"--num-cpus={args.num_cpus} must be >= 1")
     if args.seed < 0:
         parser.error(f"--seed={args.seed} must be >= 0")
+    try:  # a bad override fails here, before anything is written
+        get_config(args.preset, args.ablation).replace(
+            **parse_overrides(args.overrides, get_config(args.preset, args.ablation)))
+    except (ValueError, TypeError) as e:
+        parser.error(str(e))
     return args
 
 
@@ -252,6 +262,7 @@ def resolve_config(args) -> MPOConfig:
     config = get_config(args.preset, args.ablation)
     if args.task:
         config = config.replace(task=args.task)
+    config = config.replace(**parse_overrides(args.overrides, config))
     return prepare_logdir(config, args.logdir)
 
 

@@ -1,6 +1,6 @@
 """The learning ladder: does the agent learn, from scratch, on this machine?
 
-    python benchmarks/learning_ladder.py [--stages a,b,c] [--steps 2000000] [--logdir runs/ladder]
+    python benchmarks/learning_ladder.py [--stages a,b,c] [--steps 2000000] [--logdir runs/ladder] [--set KEY=VALUE]
 
 Three stages, each a `cpu`-preset run of agent_mpo/run.py's embedded trainer in its own
 logdir (a stage that was interrupted, or is asked for more steps, resumes from its newest
@@ -38,15 +38,17 @@ STAGES = {
 }
 
 
-def stage_config(stage: str):
-    from agent_mpo.config import get_config
-    _, ablation, overrides = STAGES[stage]
-    return get_config("cpu", ablation, task="four_goals", task_overrides=overrides)
+def stage_config(stage: str, overrides: tuple[str, ...] = ()):
+    """The stage's `cpu` configuration, with `--set KEY=VALUE` overrides (run.py's)."""
+    from agent_mpo.config import get_config, parse_overrides
+    _, ablation, task_overrides = STAGES[stage]
+    config = get_config("cpu", ablation, task="four_goals", task_overrides=task_overrides)
+    return config.replace(**parse_overrides(list(overrides), config))
 
 
-def train(stage: str, logdir: str, steps: int, seed: int) -> None:
+def train(stage: str, logdir: str, steps: int, seed: int, overrides: tuple[str, ...] = ()) -> None:
     from agent_mpo import run
-    config = run.prepare_logdir(stage_config(stage), logdir)
+    config = run.prepare_logdir(stage_config(stage, overrides), logdir)
     run.train_embedded(config, logdir, steps, seed=seed, log_every=30.0, checkpoint_every=300.0)
 
 
@@ -106,6 +108,9 @@ def main(argv=None) -> int:
     parser.add_argument("--logdir", default="runs/ladder", help="one folder per stage below it")
     parser.add_argument("--eval-seeds", type=int, default=16, help="held-out worlds per stage")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="overrides a field of every stage's configuration, as in run.py")
     parser.add_argument("--eval-only", action="store_true",
                         help="measure the stages' newest checkpoints without training")
     args = parser.parse_args(argv)
@@ -115,6 +120,11 @@ def main(argv=None) -> int:
         parser.error(f"--stages={args.stages!r}: unknown {unknown}; allowed: a, b, c")
     if args.steps < 1 or args.eval_seeds < 1:
         parser.error(f"--steps={args.steps} and --eval-seeds={args.eval_seeds} must be >= 1")
+    try:
+        for stage in stages:
+            stage_config(stage, tuple(args.overrides))
+    except (ValueError, TypeError) as e:
+        parser.error(str(e))
     from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
     from agent_mpo.run import stop_on_sigterm
     apply_xla_flags()
@@ -124,7 +134,7 @@ def main(argv=None) -> int:
     for stage in stages:
         logdir = os.path.join(args.logdir, stage)
         if not args.eval_only:
-            train(stage, logdir, args.steps, args.seed)
+            train(stage, logdir, args.steps, args.seed, tuple(args.overrides))
         result = evaluate(stage, logdir, args.eval_seeds)
         results.append(result)
         print(f"{stage} {result['name']:<16} {result['figure']:<44} "

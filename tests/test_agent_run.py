@@ -113,6 +113,36 @@ def test_help_lists_the_options(capsys):
     assert "--seed=-1 must be >= 0" in capsys.readouterr().err
 
 
+def test_set_overrides_fields_and_task_parameters_and_names_what_is_wrong(tmp_path, capsys):
+    from agent_mpo.config import parse_overrides
+    base = get_config("cpu")
+    changes = parse_overrides(["epsilon=0.1", "burn_in=10", "attention_sizes=[16, 32]",
+                               "task.world_size=12.5", "task.dropout=no"], base)
+    config = base.replace(**changes)
+    assert (config.epsilon, config.burn_in, config.attention_sizes) == (0.1, 10, (16, 32))
+    assert dict(config.task_overrides) == {"world_size": 12.5, "dropout": "no"}
+    # An int where a float goes is the same number; nothing else changes type.
+    assert parse_overrides(["epsilon=1"], base) == {"epsilon": 1.0}
+    for item, message in (("epsilon=abc", "epsilon takes a float"),
+                          ("burn_in=1.5", "burn_in takes a int"),
+                          ("nonsense=1", "'nonsense' is not a configuration field"),
+                          ("ablation=M----", "'ablation' is not a configuration field"),
+                          ("epsilon", "expected KEY=VALUE")):
+        with pytest.raises(ValueError, match=message):
+            parse_overrides([item], base)
+    # The command line refuses a bad override before anything is written, and saves a
+    # good one in the run's configuration.
+    with pytest.raises(SystemExit):
+        run.parse_args(["--set", "epsilon=fast", "--logdir", str(tmp_path / "bad")])
+    assert "epsilon takes a float" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    args = run.parse_args(["--preset", "smoke", "--set", "epsilon=0.3",
+                           "--logdir", str(tmp_path / "good")])
+    assert run.resolve_config(args).epsilon == 0.3
+    saved = json.loads((tmp_path / "good" / "config.json").read_text())
+    assert saved["epsilon"] == 0.3
+
+
 def test_training_run_writes_logs_events_and_a_checkpoint(trained):
     logdir, rows, (path, state, config, counters), _ = trained
     assert rows, "no log rows"
