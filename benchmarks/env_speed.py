@@ -113,7 +113,7 @@ class RecastClock:
 
     def __init__(self, env):
         self.seconds = 0.0
-        lidar = env.task._lidar
+        lidar = env.task.lidar_sensor
         recast = lidar._see_avatars_through_goals
 
         def timed(*args):

@@ -41,9 +41,19 @@ COPLAYER_RGBA = (0.90, 0.15, 0.15, 1.0)  # and its red expert
 
 
 class Avatar(composer.Entity):
-    """One player's body. Per-episode state (crouch, pitch) lives in `AvatarState`."""
+    """One player's body, and what it carries between steps, as dm_control's walkers do.
+
+    The entity owns its model handles (`handles`: indices into the compiled model, looked
+    up by `bind` after each compile), its per-episode `state` (an `AvatarState`: crouch,
+    look angle, visibility) and the way actions move it (`apply_action`). The task that
+    holds it calls `bind` from its `after_compile`, `reset` at every episode start and
+    `apply_action` at every step; tools pose it with `place`, `set_visible` and
+    `set_radius`. An avatar is bound to one compiled physics at a time (its task's).
+    """
 
     def _build(self, name: str, rgba=FOCAL_RGBA, silhouette: bool = True):
+        self._handles: AvatarHandles | None = None
+        self.state = AvatarState()
         self._mjcf_root = mjcf.RootElement(model=name)
         body = self._mjcf_root.worldbody.add("body", name="body")
         self.joints = [
@@ -92,6 +102,60 @@ class Avatar(composer.Entity):
     @property
     def mjcf_model(self):
         return self._mjcf_root
+
+    # ---- state in a compiled model --------------------------------------------------
+
+    def bind(self, physics) -> "AvatarHandles":
+        """Looks up this avatar's indices in `physics` (once per compile); a fresh state."""
+        self._handles = AvatarHandles(physics, self)
+        self.state = AvatarState()
+        return self._handles
+
+    @property
+    def handles(self) -> "AvatarHandles":
+        """This avatar's indices into the compiled model (qpos, qvel, ctrl, geoms, body)."""
+        if self._handles is None:
+            raise RuntimeError(f"avatar {self.mjcf_model.model!r} is not bound to a compiled "
+                               "model yet: its task binds it after compiling")
+        return self._handles
+
+    def reset(self, physics, position, yaw: float) -> None:
+        """A new episode: standing, looking level, visible in `state`, at rest at
+        `position` (3,) facing `yaw`. (Visibility in the model is the task's to set.)"""
+        self.state = AvatarState()
+        set_radius(physics.model.ptr, self._handles, dims.AVATAR_RADIUS)
+        self.place(physics, position, yaw)
+
+    def place(self, physics, position, yaw: float) -> None:
+        """Puts the avatar at `position` (3,) facing `yaw`, at rest, its drives idle."""
+        data, h = physics.data.ptr, self._handles
+        data.qpos[h.qpos[:3]] = position
+        data.qpos[h.qpos[3]] = yaw
+        data.qvel[h.qvel] = 0.0
+        data.ctrl[h.ctrl] = 0.0
+
+    def set_visible(self, physics, visible: bool, collides: bool = True) -> None:
+        """Shows or hides the avatar to every sensor and player (see `set_visible`)."""
+        self.state.visible = visible
+        set_visible(physics.model.ptr, self._handles, visible, collides=collides)
+
+    def set_radius(self, physics, radius: float) -> None:
+        """Resizes the sphere and its silhouette (see `set_radius`); `state` is unchanged."""
+        set_radius(physics.model.ptr, self._handles, radius)
+
+    def apply_action(self, physics, action: np.ndarray, random_state=None) -> None:
+        """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes
+        (the task validates and clips it: `goalcycle_suite.tasks.goalcycle.validate_action`).
+        `random_state` is unused (the signature of dm_control's walkers)."""
+        apply_action(physics.model.ptr, physics.data.ptr, self._handles, self.state, action)
+
+    def position(self, physics) -> np.ndarray:
+        """The body's (x, y, z) in the world (a copy)."""
+        return physics.data.ptr.qpos[self._handles.qpos[:3]]
+
+    def yaw(self, physics) -> float:
+        """The heading about world z, radians, as integrated (not wrapped)."""
+        return float(physics.data.ptr.qpos[self._handles.qpos_adr[3]])
 
 
 _GROUND_TYPES = (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD))
@@ -329,7 +393,9 @@ def limit_drive_force(model, handles: AvatarHandles, error_x: float, error_y: fl
 
 def apply_action(model, data, handles: AvatarHandles, state: AvatarState,
                  action: np.ndarray) -> None:
-    """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes."""
+    """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes.
+
+    The kernel behind `Avatar.apply_action`, on raw MuJoCo structures."""
     x, y, z, yaw_adr = handles.qpos_adr
     vx, vy, vz, vyaw = handles.qvel_adr
     qpos, qvel, ctrl = data.qpos, data.qvel, data.ctrl

@@ -159,7 +159,7 @@ def test_snapshot_fillers_make_what_the_constructors_make():
 def test_set_radius_writes_what_the_formula_gives():
     env = suite.load("goalcycle", "five_goals", task_kwargs={"random": 0})
     env.reset()
-    model, h = env.physics.model.ptr, env.task._handles[1]
+    model, h = env.physics.model.ptr, env.task.avatars[1].handles
     for radius in (dims.CROUCH_RADIUS, dims.AVATAR_RADIUS, 0.4):
         avatar.set_radius(model, h, radius)
         scale = radius / dims.AVATAR_RADIUS
@@ -216,7 +216,7 @@ def test_room_to_stand_matches_the_numpy_version(task):
     for episode in range(3):
         env.reset()
         model, data = env.physics.model.ptr, env.physics.data.ptr
-        h, other = env.task._handles[0], env.task._handles[1]
+        h, other = env.task.avatars[0].handles, env.task.avatars[1].handles
         layout = env.task.layout
         avatar.set_radius(model, h, dims.CROUCH_RADIUS)
         # Around obstacles, the walls and the co-player, and anywhere.
@@ -283,7 +283,7 @@ def test_culled_recast_reads_what_casting_every_goal_ray_reads(task):
         env.reset()
         model, data = env.physics.model.ptr, env.physics.data.ptr
         task_ = env.task
-        focal, other = task_._handles[0], task_._handles[1]
+        focal, other = task_.avatars[0].handles, task_.avatars[1].handles
         goals = task_.layout.goal_positions
         for _ in range(150):
             # The co-player in or beside a goal, the focal player around it.
@@ -299,10 +299,10 @@ def test_culled_recast_reads_what_casting_every_goal_ray_reads(task):
             yaw = data.qpos[focal.qpos[3]]
             fast = np.empty((lidar.NUM_RAYS, dims.LIDAR_CHANNELS), np.float32)
             slow = np.empty_like(fast)
-            task_._lidar.cast(model, data, origin, yaw, focal.body_id, fast)
+            task_.lidar_sensor.cast(model, data, origin, yaw, focal.body_id, fast)
             groups_after = model.geom_group.copy()
-            seen_through += uncull_cast(task_._lidar, model, data, origin, yaw, focal.body_id,
-                                        slow)
+            seen_through += uncull_cast(task_.lidar_sensor, model, data, origin, yaw,
+                                        focal.body_id, slow)
             assert fast.tobytes() == slow.tobytes()
             np.testing.assert_array_equal(model.geom_group, groups_after)  # goals restored
     assert seen_through > 10  # rays that saw a co-player through a goal

@@ -142,8 +142,12 @@ def test_a_follower_sees_the_expert_it_trails_at_3_to_6_m():
 
 # ---- (b) the silhouette never collides -------------------------------------------------
 
+def _handles(env):
+    return [avatar.handles for avatar in env.task.avatars]
+
+
 def silhouette_ids(env) -> list[int]:
-    return [h.silhouette_id for h in env.task._handles]
+    return [h.silhouette_id for h in _handles(env)]
 
 
 def test_the_silhouette_is_massless_and_no_geom_collides_with_it():
@@ -151,7 +155,7 @@ def test_the_silhouette_is_massless_and_no_geom_collides_with_it():
     model = env.physics.model.ptr
     ids = silhouette_ids(env)
     assert len(ids) == 2 and min(ids) >= 0
-    for h, g in zip(env.task._handles, ids):
+    for h, g in zip(_handles(env), ids):
         assert model.geom_bodyid[g] == h.body_id
         assert model.geom_contype[g] == 0
         assert not np.any(model.geom_contype & model.geom_conaffinity[g])
@@ -181,7 +185,7 @@ def _trajectory(env, actions, reset=None):
         rewards.append(ts.reward)
         contacts = data.contact.geom[:data.ncon]
         assert not silhouettes & set(contacts.ravel().tolist()), "a silhouette touched something"
-        touched += int(np.any(np.isin(contacts, [h.geom_id for h in env.task._handles])))
+        touched += int(np.any(np.isin(contacts, [h.geom_id for h in _handles(env)])))
     scores = [p.score for p in env.task.snapshot(env.physics).players]
     return np.array(states), np.array(rewards), scores, touched
 

@@ -58,6 +58,19 @@ def _capsule_bounds(radius: float, half_length: float):
     return radius + half_length, (radius, radius, radius + half_length)
 
 
+def existing_render_contexts(physics):
+    """dm_control's rendering contexts of `physics` when it has made some, else None.
+
+    `Physics.contexts` makes them on first use (an OpenGL context: slow, and it fails
+    where no GL backend exists) and dm_control offers no public way to ask whether they
+    exist; this asks its `_contexts` slot, the one place the suite reads dm_control's
+    private state. A renderer holds its own copy of the heightfield, so a new layout must
+    be uploaded to it (`GoalCycleArena.apply_layout`); MuJoCo renderers made after the
+    layout (`mujoco.Renderer`, the viewers') upload it themselves.
+    """
+    return getattr(physics, "_contexts", None)
+
+
 class GoalCycleArena(composer.Arena):
     """Square world of side `params.world_size` centred on the origin."""
 
@@ -155,9 +168,10 @@ class GoalCycleArena(composer.Arena):
             normalised = (np.asarray(layout.terrain.heights) + a) / (2 * a)
             start = model.hfield_adr[hid]
             model.hfield_data[start:start + normalised.size] = normalised.ravel()
-            if physics._contexts:  # a renderer exists: it holds its own copy of the samples
-                with physics.contexts.gl.make_current() as ctx:
-                    ctx.call(mjlib.mjr_uploadHField, model.ptr, physics.contexts.mujoco.ptr, hid)
+            contexts = existing_render_contexts(physics)
+            if contexts:  # a renderer exists: it holds its own copy of the samples
+                with contexts.gl.make_current() as ctx:
+                    ctx.call(mjlib.mjr_uploadHField, model.ptr, contexts.mujoco.ptr, hid)
 
         half_pillar = (dims.PILLAR_HEIGHT + dims.PILLAR_BURY) / 2
         for i, geom in enumerate(self.pillars):

@@ -17,9 +17,7 @@ from dm_env import specs
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import CLASS_AVATAR, CLASS_NONE, GoalCycleArena
 from goalcycle_suite.arenas.layout import WorldLayout, sample_layout
-from goalcycle_suite.avatar import (
-    COPLAYER_RGBA, FOCAL_RGBA, Avatar, AvatarHandles, AvatarState, apply_action, set_radius,
-    set_visible)
+from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA, Avatar
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.lidar import NUM_RAYS, Lidar
@@ -88,7 +86,11 @@ class GoalCycleTask(composer.Task):
     """One focal player (index 0) and optional co-players in a GoalCycle3D world.
 
     Rewards: the focal player's game reward this step. Each player is scored by the same
-    rules independently; `snapshot` exposes every player's score.
+    rules independently; `snapshot` exposes every player's score, `player_rewards` every
+    player's reward of the last step.
+
+    The players' bodies are `avatars` (entities that own their model handles, state and
+    action); tools read each player's sensors through `cast_lidar` and `avatar_sensor`.
     """
 
     def __init__(self, params: TaskParams, coplayers: Sequence[CoPlayer] | None = None):
@@ -97,9 +99,8 @@ class GoalCycleTask(composer.Task):
         self._coplayers = list(default_coplayers(params, trajectory) if coplayers is None
                                else coplayers)
         self._arena = GoalCycleArena(params)
-        self._avatars = [Avatar(name="focal", rgba=FOCAL_RGBA)]
-        self._avatars += [Avatar(name=f"coplayer_{i}", rgba=COPLAYER_RGBA)
-                          for i in range(len(self._coplayers))]
+        self._avatars = (Avatar(name="focal", rgba=FOCAL_RGBA),) + tuple(
+            Avatar(name=f"coplayer_{i}", rgba=COPLAYER_RGBA) for i in range(len(self._coplayers)))
         for avatar in self._avatars:
             self._arena.attach(avatar)
         self.set_timesteps(control_timestep=dims.CONTROL_TIMESTEP,
@@ -125,9 +126,11 @@ class GoalCycleTask(composer.Task):
         }
         for obs in self._task_observables.values():
             obs.enabled = True
-        self._handles: list[AvatarHandles] | None = None
+        self._lidar: Lidar | None = None
         self._step_count = 0
         self._focal_reward = 0.0
+        self._no_rewards = read_only(np.zeros(self.num_players))
+        self._player_rewards = self._no_rewards
 
     # ---- composer.Task interface ------------------------------------------------------
 
@@ -155,6 +158,28 @@ class GoalCycleTask(composer.Task):
     def layout(self) -> WorldLayout | None:
         return self._layout
 
+    @property
+    def avatars(self) -> tuple[Avatar, ...]:
+        """Every player's avatar entity, the focal player's first (`Snapshot.players`'
+        order); each owns its `handles`, `state` and `apply_action`."""
+        return self._avatars
+
+    @property
+    def coplayers(self) -> tuple[CoPlayer, ...]:
+        """The controllers of players 1.. (index i - 1 drives player i)."""
+        return tuple(self._coplayers)
+
+    @property
+    def lidar_sensor(self) -> Lidar:
+        """The compiled model's LIDAR caster, shared by every player (after compile)."""
+        return self._lidar
+
+    @property
+    def player_rewards(self) -> np.ndarray:
+        """Every player's game reward of the last step, read-only (the focal player's is
+        `get_reward`'s); zeros after a reset."""
+        return self._player_rewards
+
     def action_spec(self, physics):
         return specs.BoundedArray(shape=(5,), dtype=np.float64, minimum=-1.0, maximum=1.0,
                                   name="\t".join(ACTION_NAMES))
@@ -168,22 +193,21 @@ class GoalCycleTask(composer.Task):
 
     def after_compile(self, physics, random_state):
         model = physics.model
-        self._handles = [AvatarHandles(physics, a) for a in self._avatars]
+        handles = [avatar.bind(physics) for avatar in self._avatars]
         geom_class = np.full(model.ngeom, CLASS_NONE, dtype=np.int8)
         for gid, cls in self._arena.geom_classes(physics).items():
             geom_class[gid] = cls
-        for h in self._handles:
+        for h in handles:
             geom_class[h.geom_id] = CLASS_AVATAR
         terrain_id = physics.bind(self._arena.terrain).element_id
         hfield_id = None if self._params.flat else int(model.geom_dataid[terrain_id])
         self._lidar = Lidar(model, geom_class, terrain_id, hfield_id)
         self._goal_geom_ids = self._arena.goal_geom_ids(physics)
         # Per-player qpos addresses of (x, y, z) and yaw, for vectorised reads.
-        self._xyz_adr = np.stack([h.qpos[:3] for h in self._handles])
-        self._yaw_adr = np.array([h.qpos[3] for h in self._handles])
+        self._xyz_adr = np.stack([h.qpos[:3] for h in handles])
+        self._yaw_adr = np.array([h.qpos[3] for h in handles])
         self._focal_yaw = int(self._yaw_adr[0])
-        self._focal_body = self._handles[0].body_id
-        self._states = [AvatarState() for _ in self._avatars]
+        self._focal_body = handles[0].body_id
         self._kinematic: list[int] = []
         self._avatar_obs = np.zeros(3, dtype=np.float32)
         self._avatar_seen = False
@@ -220,20 +244,15 @@ class GoalCycleTask(composer.Task):
         self._arena.apply_layout(physics, layout)
         self._lidar.refresh_terrain(model)
         self._lidar.geom_rgb[self._goal_geom_ids] = layout.goal_colors
-        self._states = [AvatarState() for _ in self._avatars]
-        for h, state, pos, yaw in zip(self._handles, self._states, layout.spawn_positions,
-                                      layout.spawn_yaws):
-            set_radius(model, h, dims.AVATAR_RADIUS)
-            data.qpos[h.qpos[:3]] = pos
-            data.qpos[h.qpos[3]] = yaw
-            data.qvel[h.qvel] = 0.0
-            data.ctrl[h.ctrl] = 0.0
+        for avatar, pos, yaw in zip(self._avatars, layout.spawn_positions, layout.spawn_yaws):
+            avatar.reset(physics, pos, yaw)
         self._game_states = [game.PlayerGameState() for _ in self._avatars]
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
         self._containing = np.full(self.num_players, -1)  # the next step's buffer
         self._step_count = 0
         self._focal_reward = 0.0
+        self._player_rewards = self._no_rewards
         self._goal_xyz = layout.goal_positions
         self._goal_r2 = layout.goal_radius ** 2
         self._goal_positions_ro = read_only(layout.goal_positions)
@@ -244,7 +263,7 @@ class GoalCycleTask(composer.Task):
                                 self._params.world_size)
         self._dropout = dropout.make_schedule(self._params, rng)
         coplayer_visible = self._dropout.initial_visible()
-        self._set_coplayers_visible(model, coplayer_visible)
+        self._set_coplayers_visible(physics, coplayer_visible)
         self._update_avatar_sensor(data)
         snapshot = self.snapshot(physics)
         for i, controller in enumerate(self._coplayers, start=1):
@@ -256,18 +275,17 @@ class GoalCycleTask(composer.Task):
 
     def before_step(self, physics, action, random_state):
         action = validate_action(action)
-        model, data = physics.model.ptr, physics.data.ptr
         if not self._coplayers:
-            apply_action(model, data, self._handles[0], self._states[0], action)
+            self._avatars[0].apply_action(physics, action)
         else:
             # Every player acts on the same state: all actions are chosen and validated
             # before any is applied.
             snapshot = self.snapshot(physics)
             actions = [action] + [None if c.kinematic else validate_action(c.act(snapshot, i))
                                   for i, c in enumerate(self._coplayers, start=1)]
-            for h, state, a in zip(self._handles, self._states, actions):
+            for avatar, a in zip(self._avatars, actions):
                 if a is not None:
-                    apply_action(model, data, h, state, a)
+                    avatar.apply_action(physics, a)
         self._state_version += 1
 
     def after_step(self, physics, random_state):
@@ -279,10 +297,10 @@ class GoalCycleTask(composer.Task):
         mujoco.mj_kinematics(model, data)
         if self._coplayers:
             visible = self._dropout.next_visible(self._step_count)
-            if visible != self._states[1].visible:
-                self._set_coplayers_visible(model, visible)
+            if visible != self._avatars[1].state.visible:
+                self._set_coplayers_visible(physics, visible)
         # Goal entries and the AVATAR sensor (after the visibility it reports) in one call.
-        self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
+        self._avatar_seen = len(self._avatars) > 1 and self._avatars[1].state.visible
         current = self._containing
         entries = geometry.entries_and_sensor(
             data.qpos, self._xyz_adr, self._goal_xyz, self._goal_r2, self._inside, current,
@@ -307,38 +325,78 @@ class GoalCycleTask(composer.Task):
         players entered one."""
         focal_reward = 0.0
         if entries:
+            rewards = np.zeros(self.num_players)
             for p in np.flatnonzero((current >= 0) & (current != self._inside)):
                 reward, self._game_states[p] = game.enter_goal(
                     self._game_states[p], int(current[p]), self._layout.orders)
                 self._scores[p] += reward
+                rewards[p] = reward
                 if p == 0:
                     focal_reward = reward
+            self._player_rewards = read_only(rewards)
+        else:
+            self._player_rewards = self._no_rewards
         self._inside, self._containing = current, self._inside
         return focal_reward
 
     def _place_kinematic(self, physics) -> None:
         """Puts replayed avatars where their recording says they are at this step."""
-        data = physics.data.ptr
         snapshot = self.snapshot(physics)
         for i in self._kinematic:
             position, yaw = self._coplayers[i - 1].pose(snapshot, i)
-            h = self._handles[i]
-            data.qpos[h.qpos[:3]] = position
-            data.qpos[h.qpos[3]] = yaw
-            data.qvel[h.qvel] = 0.0
-            data.ctrl[h.ctrl] = 0.0
+            self._avatars[i].place(physics, position, yaw)
         self._state_version += 1
 
-    def _set_coplayers_visible(self, model, visible: bool) -> None:
-        for i, (h, state) in enumerate(zip(self._handles[1:], self._states[1:])):
-            state.visible = visible
-            set_visible(model, h, visible, collides=not self._coplayers[i].kinematic)
+    def _set_coplayers_visible(self, physics, visible: bool) -> None:
+        for avatar, controller in zip(self._avatars[1:], self._coplayers):
+            avatar.set_visible(physics, visible, collides=not controller.kinematic)
 
     # ---- observations -----------------------------------------------------------------
 
     def lidar(self, physics) -> np.ndarray:
         """The focal player's (14, 14, 9) LIDAR reading in the current state."""
         return self._observe_lidar(physics)
+
+    def cast_lidar(self, physics, player: int = 0, out: np.ndarray | None = None) -> np.ndarray:
+        """Player `player`'s (14, 14, 9) float32 LIDAR reading in the current state, from
+        its own viewpoint (its own body excluded); player 0's is the "lidar" observation.
+
+        out: a C-contiguous float32 array of that shape to write into (returned).
+        """
+        if not 0 <= player < len(self._avatars):
+            raise ValueError(f"player={player!r} is outside the task's players "
+                             f"[0, {len(self._avatars) - 1}]")
+        if out is None:
+            out = np.empty((dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
+                           dtype=np.float32)  # every entry is written
+        elif (out.shape != (dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS)
+              or out.dtype != np.float32 or not out.flags.c_contiguous):
+            raise ValueError(f"out has shape {out.shape} and dtype {out.dtype}; expected a "
+                             f"C-contiguous float32 array of shape "
+                             f"{(dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS)}")
+        data = physics.data.ptr
+        qpos = data.qpos
+        self._lidar.cast(physics.model.ptr, data, qpos[self._xyz_adr[player]],
+                         qpos[int(self._yaw_adr[player])], self._avatars[player].handles.body_id,
+                         out.reshape(NUM_RAYS, dims.LIDAR_CHANNELS))
+        return out
+
+    def avatar_sensor(self, physics, player: int = 0) -> tuple[np.ndarray, bool]:
+        """Player `player`'s AVATAR sensor in the current state: the nearest other visible
+        player's offset (3,) float32 in `player`'s frame (x forward, y left, z up), and
+        whether any other player is visible (zeros when none is). Player 0's is the
+        "avatar" and "avatar_visible" observations. A hidden (dropped-out) player still
+        senses the others; the focal player is never hidden."""
+        if not 0 <= player < len(self._avatars):
+            raise ValueError(f"player={player!r} is outside the task's players "
+                             f"[0, {len(self._avatars) - 1}]")
+        rows = [player] + [i for i, avatar in enumerate(self._avatars)
+                           if i != player and avatar.state.visible]
+        out = np.zeros(3, dtype=np.float32)
+        if len(rows) > 1:
+            geometry.nearest_egocentric_in(physics.data.ptr.qpos, self._xyz_adr[rows],
+                                           int(self._yaw_adr[player]), out)
+        return out, len(rows) > 1
 
     def _observe_lidar(self, physics):
         data = physics.data.ptr
@@ -351,7 +409,7 @@ class GoalCycleTask(composer.Task):
 
     def _update_avatar_sensor(self, data) -> None:
         """The AVATAR sensor, read once per step by both of its observables."""
-        self._avatar_seen = len(self._handles) > 1 and self._states[1].visible
+        self._avatar_seen = len(self._avatars) > 1 and self._avatars[1].state.visible
         if self._avatar_seen:
             geometry.nearest_egocentric_in(data.qpos, self._xyz_adr, self._yaw_adr[0],
                                            self._avatar_obs)
@@ -390,7 +448,8 @@ class GoalCycleTask(composer.Task):
         scores = self._scores.tolist()
         game_states = self._game_states
         players = []
-        for i, state in enumerate(self._states):
+        for i, avatar in enumerate(self._avatars):
+            state = avatar.state
             players.append(make_player_snapshot(
                 positions[i], (yaws[i] + math.pi) % _TAU - math.pi, scores[i],
                 bool(state.visible), game_states[i].last_goal, state.crouched))

@@ -128,11 +128,7 @@ class AgentCoPlayer(CoPlayer):
     def observation(self, snapshot, player) -> dict:
         from goalcycle_suite.tasks import geometry
         task, physics = self._env.task, self._env.physics
-        model, data = physics.model.ptr, physics.data.ptr
-        handles = task._handles[player]
-        buffer = np.zeros((dims.LIDAR_ROWS * dims.LIDAR_COLS, dims.LIDAR_CHANNELS), np.float32)
-        task._lidar.cast(model, data, data.qpos[handles.qpos[:3]], data.qpos[handles.qpos[3]],
-                         handles.body_id, buffer)
+        lidar = task.cast_lidar(physics, player)
         others = [p.position for i, p in enumerate(snapshot.players) if i != player and p.visible]
         avatar = np.zeros(3, dtype=np.float32)
         if others:
@@ -140,8 +136,7 @@ class AgentCoPlayer(CoPlayer):
             geometry.nearest_egocentric(positions, float(snapshot.players[player].yaw), avatar)
         score = snapshot.players[player].score
         reward, self._score = score - self._score, score
-        return {"lidar": buffer.reshape(dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
-                "avatar": avatar, "avatar_visible": np.float32(bool(others)),
+        return {"lidar": lidar, "avatar": avatar, "avatar_visible": np.float32(bool(others)),
                 "prev_reward": np.float32(reward)}
 
     def act(self, snapshot, player) -> np.ndarray:

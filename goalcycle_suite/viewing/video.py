@@ -201,9 +201,9 @@ class VideoWriter:
 
 def focal_pitch(env) -> float:
     """The focal avatar's look angle (radians), 0 when the task does not expose it."""
-    states = getattr(env.task, "_states", None)  # the task keeps the look angle privately
+    avatars = getattr(env.task, "avatars", None)  # GoalCycleTask's avatar entities
     try:
-        return float(states[0].pitch)
+        return float(avatars[0].state.pitch)
     except (TypeError, IndexError, AttributeError):
         return 0.0
 
@@ -291,26 +291,22 @@ class TrajectoryScene:
     """Poses a recorded episode's players in its rebuilt world, step by step."""
 
     def __init__(self, trajectory):
-        from goalcycle_suite.avatar import set_radius, set_visible
-        self._set_radius, self._set_visible = set_radius, set_visible
         self.trajectory = trajectory
         self.env = scene_for(trajectory)
-        task = self.env.task
-        self._handles = task._handles  # per-avatar qpos and geom indices
+        self._avatars = self.env.task.avatars
         self.physics = self.env.physics
 
     def pose(self, t: int) -> None:
         """Puts every player where the recording has it after `t` steps."""
         tr = self.trajectory
-        model, data = self.physics.model.ptr, self.physics.data.ptr
-        for p, h in enumerate(self._handles):
+        physics = self.physics
+        for p, avatar in enumerate(self._avatars):
             crouched = bool(tr.crouched[t, p])
-            self._set_radius(model, h, dims.CROUCH_RADIUS if crouched else dims.AVATAR_RADIUS)
+            avatar.set_radius(physics, dims.CROUCH_RADIUS if crouched else dims.AVATAR_RADIUS)
             if p > 0:
-                self._set_visible(model, h, bool(tr.visible[t, p]), collides=False)
-            data.qpos[h.qpos[:3]] = tr.positions[t, p]
-            data.qpos[h.qpos[3]] = tr.yaws[t, p]
-            data.qvel[h.qvel] = 0.0
+                avatar.set_visible(physics, bool(tr.visible[t, p]), collides=False)
+            avatar.place(physics, tr.positions[t, p], tr.yaws[t, p])
+        model, data = physics.model.ptr, physics.data.ptr
         mujoco.mj_kinematics(model, data)
         mujoco.mj_camlight(model, data)
 
