@@ -120,6 +120,32 @@ class GoalCycleEnvironment(composer.Environment):
         plain = self._plain_observables
         if plain is None or self._reset_next_step:
             return super().step(action)
+        divergent = self._advance(action)
+        obs = self._observation_type([(name, read() if fresh else np.array(read()))
+                                      for name, read, fresh in plain])
+        step_type, reward, discount = self._outcome(divergent)
+        return dm_env.TimeStep(step_type, reward, discount, obs)
+
+    def step_into(self, action, out) -> tuple[dm_env.StepType, float, float]:
+        """`step(action)` with the observation written into `out` (a mapping from each
+        observation's name to an array of its shape, e.g. one row of a batch) instead of
+        a new mapping; returns (step_type, reward, discount), with reward 0.0 and discount
+        1.0 for a FIRST step (dm_env's None). The same steps, bit for bit, as `step`."""
+        plain = self._plain_observables
+        if plain is None or self._reset_next_step:
+            timestep = super().step(action)
+            for name, value in timestep.observation.items():
+                out[name][...] = value
+            if timestep.first():
+                return timestep.step_type, 0.0, 1.0
+            return timestep.step_type, timestep.reward, timestep.discount
+        divergent = self._advance(action)
+        for name, read, _ in plain:
+            out[name][...] = read()
+        return self._outcome(divergent)
+
+    def _advance(self, action) -> bool:
+        """The plain control step up to the observations; True when the physics diverged."""
         physics = self._physics_proxy
         # Validation happens first: a bad action raises before anything has changed.
         self._hooks.before_step(physics, action, self._random_state)
@@ -132,15 +158,18 @@ class GoalCycleEnvironment(composer.Environment):
             logging.warning(error)
             divergent = True
         self._hooks.after_step(physics, self._random_state)
-        obs = self._observation_type([(name, read() if fresh else np.array(read()))
-                                      for name, read, fresh in plain])
+        return divergent
+
+    def _outcome(self, divergent: bool) -> tuple[dm_env.StepType, float, float]:
+        """The step type, reward and discount after `_advance` (and its observations)."""
         if divergent:
             self._reset_next_step = True
-            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, obs)
+            return dm_env.StepType.LAST, 0.0, 0.0
+        physics = self._physics_proxy
         reward = self._task.get_reward(physics)
         discount = self._task.get_discount(physics)
         if (self._task.should_terminate_episode(physics)
                 or self._mj_data.time >= self._time_limit):
             self._reset_next_step = True
-            return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)
-        return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)
+            return dm_env.StepType.LAST, reward, discount
+        return dm_env.StepType.MID, reward, discount
