@@ -176,8 +176,16 @@ class VectorEnv:
 
     # ---- stepping ---------------------------------------------------------------------
 
-    def reset(self) -> VectorTimeStep:
-        """Starts a new episode in every world; every row is a FIRST step."""
+    def reset(self, seeds: Sequence[int | None] | int | None = None) -> VectorTimeStep:
+        """Starts a new episode in every world; every row is a FIRST step.
+
+        `seeds` (as the constructor takes them) reseeds the worlds first: world b then
+        plays the episodes of a new `suite.load(..., {"random": seeds[b]})`."""
+        if seeds is not None:
+            world_seeds = _world_seeds(seeds, self._num_envs)
+            for env, seed in zip(self._envs, world_seeds):
+                env.random_state.seed(seed)  # in place: the task's controllers hold it
+            self._seeds = tuple(world_seeds)
         for b in range(self._num_envs):
             self._reset_world(b)
         self._needs_reset[:] = False

@@ -163,3 +163,16 @@ def test_bad_action_shape_names_the_expected_one():
     vector.reset()
     with pytest.raises(ValueError, match=r"actions has shape \(5,\); expected \(2, 5\)"):
         vector.step(np.zeros(5))
+
+
+def test_reset_with_seeds_reseeds_every_world():
+    vector = VectorEnv("five_goals", num_envs=2, seeds=[0, 1])
+    vector.reset()
+    vector.step(np.zeros((2, 5)))
+    batch = vector.reset(seeds=[9, 4])
+    assert vector.seeds == (9, 4)
+    for b, seed in enumerate((9, 4)):
+        single = suite.load("goalcycle", "five_goals", task_kwargs={"random": seed})
+        assert np.array_equal(batch.observation["lidar"][b], single.reset().observation["lidar"])
+    with pytest.raises(ValueError, match=r"seeds has 1 entries"):
+        vector.reset(seeds=[1])
