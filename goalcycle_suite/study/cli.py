@@ -42,7 +42,10 @@ def serve(args) -> int:
                             ws_max_size=MAX_FRAME, ws_ping_interval=20.0,
                             ws_ping_timeout=20.0, timeout_graceful_shutdown=10,
                             access_log=args.log_level == "debug")
-    uvicorn.Server(config).run()
+    try:
+        uvicorn.Server(config).run()
+    except KeyboardInterrupt:  # uvicorn raises the caught SIGINT again once it has stopped
+        pass
     print("stopped; every recording is closed", flush=True)
     return 0
 

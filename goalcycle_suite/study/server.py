@@ -258,7 +258,20 @@ class Connection:
     # ---- the session ------------------------------------------------------------------
 
     async def run(self) -> None:
-        self._main = asyncio.current_task()
+        """The session, in a task of its own: `stop()` cancels that task, never the
+        server's connection handler."""
+        self._main = asyncio.create_task(self._session())
+        try:
+            await asyncio.wait({self._main})
+        except asyncio.CancelledError:
+            self._stopping = True
+            self._main.cancel()
+            await asyncio.wait({self._main})
+            raise
+        if not self._main.cancelled() and self._main.exception() is not None:
+            raise self._main.exception()
+
+    async def _session(self) -> None:
         receiver = asyncio.create_task(self._receive())
         try:
             try:
@@ -277,9 +290,6 @@ class Connection:
         except (WebSocketDisconnect, ConnectionError, asyncio.TimeoutError, RuntimeError) \
                 as error:
             log.info("connection ended: %r", error)
-        except asyncio.CancelledError:
-            if not self._stopping:
-                raise
         finally:
             receiver.cancel()
             with contextlib.suppress(BaseException):

@@ -1,0 +1,493 @@
+"""The study server (goalcycle_suite.study): the study file, the messages, a participant's
+trials over a real WebSocket (Starlette's test client), the recordings, the safety rules
+and a Ctrl-C of the real command."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("fastapi")
+with warnings.catch_warnings():  # Starlette would rather its test client used httpx2
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient  # noqa: E402
+
+from goalcycle_suite import probes  # noqa: E402
+from goalcycle_suite.recording import read_trajectory  # noqa: E402
+from goalcycle_suite.study import protocol  # noqa: E402
+from goalcycle_suite.study.server import create_app  # noqa: E402
+from goalcycle_suite.study.studyfile import StudyError, load_study, parse_study  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+EXAMPLE = REPO / "studies" / "example.toml"
+TOKEN = "experimenter-token-for-tests"
+SOLO, BOT = "empty_4goal_c0_a", "four_goals"
+
+
+def small_study(**extra_trials):
+    trials = [{"name": "solo", "probe": SOLO, "length": 45},
+              {"name": "beside_bot", "task": BOT, "coplayer": "bot", "dropout": "half",
+               "length": 30, "seed": 900_000_123},
+              {"name": "replay", "probe": "empty_4goal_c1_a", "coplayer": "replay",
+               "length": 20}]
+    return parse_study({"study": {"name": "unit", "consent": "ok?"}, "trials": trials})
+
+
+@pytest.fixture
+def client(tmp_path):
+    app = create_app(small_study(), tmp_path, token=TOKEN, warmup=False)
+    with TestClient(app) as c:
+        c.out = tmp_path / "unit"
+        c.server = app.state.study_server
+        yield c
+
+
+def receive_until(ws, kind, limit=10_000):
+    """Messages up to and including the first of type `kind`."""
+    seen = []
+    for _ in range(limit):
+        message = ws.receive_json()
+        seen.append(message)
+        if message["type"] == kind:
+            return seen
+    raise AssertionError(f"no {kind!r} message")
+
+
+def join(client, ws, creds=None):
+    creds = creds or client.post("/api/participants").json()
+    ws.send_json({"type": "hello", **creds})
+    return creds, receive_until(ws, "trial")
+
+
+def wait_for(predicate, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+# ---- the study file ------------------------------------------------------------------
+
+
+def test_example_study_parses():
+    study = load_study(EXAMPLE)
+    assert [t.coplayer for t in study.trials] == ["none", "bot", "replay"]
+    assert study.trials[0].probe and study.trials[1].dropout == "half"
+    assert study.consent.strip() and study.instructions.strip() and not study.has_agent
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"colour": "red"}, "unknown field"),
+    ({"name": "a b"}, "name"),
+    ({"task": BOT}, "exactly one of task"),
+    ({"probe": "nope"}, "unknown probe"),
+    ({"coplayer": "ghost"}, "coplayer"),
+    ({"dropout": "half"}, "needs a co-player"),
+    ({"length": 0}, "length"),
+    ({"length": 1.5}, "length"),
+    ({"seed": 5}, "seed is for tasks"),
+    ({"coplayer": "replay", "recording": "missing.mcap"}, "does not exist"),
+    ({"coplayer": "agent"}, "checkpoint"),
+    ({"checkpoint": "x"}, "for coplayer"),
+])
+def test_study_file_errors(change, message):
+    trial = {"name": "t", "probe": SOLO, **change}
+    with pytest.raises(StudyError, match=message):
+        parse_study({"study": {"name": "s"}, "trials": [trial]})
+
+
+def test_study_file_level_errors(tmp_path):
+    with pytest.raises(StudyError, match="unique"):
+        parse_study({"study": {"name": "s"}, "trials": [{"name": "t", "probe": SOLO}] * 2})
+    with pytest.raises(StudyError, match="unknown field"):
+        parse_study({"study": {"name": "s", "extra": 1}, "trials": [{"name": "t", "probe": SOLO}]})
+    with pytest.raises(StudyError, match="seed"):
+        parse_study({"study": {"name": "s"}, "trials": [
+            {"name": "t", "task": BOT, "seed": probes.PROBE_SEED_MIN}]})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[study\n")
+    with pytest.raises(StudyError, match="TOML"):
+        load_study(bad)
+
+
+def test_task_seeds_are_per_participant_held_out_worlds():
+    trial = small_study().trials[1].__class__(name="t", task=BOT)
+    a, b = trial.world_seed("s", "p0001", 1), trial.world_seed("s", "p0002", 1)
+    assert a != b and a == trial.world_seed("s", "p0001", 1)
+    assert 900_000_000 <= a < probes.PROBE_SEED_MIN
+
+
+# ---- messages ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, code", [
+    ("{nope", "bad_json"),
+    ("[1, 2]", "invalid"),
+    ('{"type": "launch"}', "invalid"),
+    ('{"type": "keys", "keys": ["w"], "extra": 1}', "invalid"),
+    ('{"type": "keys", "keys": ["escape"]}', "invalid"),
+    ('{"type": "keys", "keys": "w"}', "invalid"),
+    ('{"type": "hello", "participant": "../x", "key": "abcdefgh"}', "invalid"),
+    ('{"type": "ping", "t": NaN}', "invalid"),
+    ("x" * (protocol.MAX_MESSAGE_BYTES + 1), "too_large"),
+    (None, "binary"),
+])
+def test_message_checks(text, code):
+    with pytest.raises(protocol.MessageError) as error:
+        protocol.parse(text, b"\x00" if text is None else None)
+    assert error.value.code == code
+
+
+def test_good_messages_and_token_bucket():
+    assert protocol.parse('{"type": "keys", "keys": ["w", "left", "space"]}').keys == \
+        ["w", "left", "space"]
+    assert isinstance(protocol.parse('{"type": "start"}'), protocol.Start)
+    clock = [0.0]
+    bucket = protocol.TokenBucket(rate=10, burst=5, clock=lambda: clock[0])
+    assert sum(bucket.take() for _ in range(20)) == 5
+    clock[0] += 1.0
+    assert sum(bucket.take() for _ in range(20)) == 5  # refilled to the burst, no more
+
+
+# ---- a participant's trials -----------------------------------------------------------
+
+
+def test_a_trial_is_played_and_recorded(client):
+    with client.websocket_connect("/ws") as ws:
+        creds, seen = join(client, ws)
+        assert [m["type"] for m in seen] == ["welcome", "loading", "trial"]
+        trial = seen[-1]
+        ids = {e["id"] for e in trial["world"]["entities"]}
+        assert {"terrain", "barrier", "goal_0", "goal_3"} <= ids
+        goal = next(e for e in trial["world"]["entities"] if e["id"] == "goal_0")
+        assert goal["spheres"][0]["color"]["a"] < 1  # translucent, as on /world
+        start = np.array(trial["state"]["players"][0]["p"])
+        ws.send_json({"type": "keys", "keys": ["w"]})
+        ws.send_json({"type": "start"})
+        seen = receive_until(ws, "trial_end")
+        states = [m for m in seen if m["type"] == "state"]
+        assert len(states) == 45 and states[-1]["steps_left"] == 0
+        assert np.linalg.norm(np.array(states[-1]["players"][0]["p"]) - start) > 1.0
+        end = seen[-1]
+        assert end["index"] == 0 and end["steps"] == 45 and end["next"]
+    path = client.out / creds["participant"] / "01_solo.mcap"
+    assert wait_for(path.exists)
+    trajectory = read_trajectory(path)
+    assert trajectory.source == "human" and trajectory.complete and trajectory.num_steps == 45
+    meta = trajectory.metadata
+    assert (meta["participant_id"], meta["study"], meta["trial"], meta["probe"]) == \
+        (creds["participant"], "unit", "solo", SOLO)
+    np.testing.assert_array_equal(trajectory.actions[:, 0], 1.0)  # W held: forward
+    # the world the page drew is the recorded world
+    np.testing.assert_allclose(
+        [s["pose"]["position"].get("x", 0.0) for e in trial["world"]["entities"]
+         if e["id"].startswith("goal_") for s in e["spheres"]],
+        trajectory.goal_positions[:, 0], atol=1e-3)
+    # a participant's probe trial replaces a synthetic demonstration
+    env = probes.load_probe(SOLO, replay_path=os.fspath(path), episode_length=10)
+    env.reset()
+    for _ in range(5):
+        env.step(np.zeros(5))
+    coplayer = env.task.snapshot(env.physics).players[1]
+    np.testing.assert_allclose(coplayer.position, trajectory.positions[5, 0], atol=1e-6)
+    record = json.loads((client.out / creds["participant"] / "participant.json").read_text())
+    assert record["trials"][0]["status"] == "completed" and "key" not in record
+
+
+def test_bad_messages_get_error_frames_and_the_session_goes_on(client):
+    with client.websocket_connect("/ws") as ws:
+        ws.send_json({"type": "start"})
+        assert ws.receive_json()["code"] == "no_hello"
+        join(client, ws)
+        ws.send_json({"type": "start"})
+        for bad in ["{oops", '{"type": "keys", "keys": ["w"], "x": 0}',
+                    '{"type": "keys", "keys": ["f1"]}', "y" * 10_000]:
+            ws.send_text(bad)
+        ws.send_bytes(b"\x01\x02")
+        ws.send_json({"type": "start"})  # already started
+        ws.send_json({"type": "keys", "keys": ["d"]})
+        seen = receive_until(ws, "trial_end")
+        codes = [m["code"] for m in seen if m["type"] == "error"]
+        assert codes == ["bad_json", "invalid", "invalid", "too_large", "binary",
+                         "not_waiting"]
+        assert sum(m["type"] == "state" for m in seen) == 45
+
+
+def test_a_flood_is_rate_limited_and_the_session_goes_on(client):
+    with client.websocket_connect("/ws") as ws:
+        join(client, ws)
+        ws.send_json({"type": "start"})
+        for _ in range(protocol.BURST + 200):
+            ws.send_text('{"type": "keys", "keys": ["w"]}')
+        seen = receive_until(ws, "trial_end")
+        errors = [m for m in seen if m["type"] == "error"]
+        assert errors and {m["code"] for m in errors} == {"rate_limited"} and len(errors) <= 3
+        assert sum(m["type"] == "state" for m in seen) == 45
+
+
+def test_a_dropped_connection_keeps_the_recording_and_reconnecting_goes_on(client):
+    with client.websocket_connect("/ws") as ws:
+        creds, _ = join(client, ws)
+        ws.send_json({"type": "keys", "keys": ["w", "left"]})
+        ws.send_json({"type": "start"})
+        for _ in range(10):
+            assert ws.receive_json()["type"] == "state"
+    folder = client.out / creds["participant"]
+    record = folder / "participant.json"
+    assert wait_for(lambda: json.loads(record.read_text())["trials"])
+    row = json.loads(record.read_text())["trials"][0]
+    assert row["status"] == "interrupted" and 10 <= row["steps"] < 45
+    trajectory = read_trajectory(folder / "01_solo.mcap", allow_truncated=True)
+    assert not trajectory.complete and trajectory.num_steps == row["steps"]
+    assert sorted(os.listdir(folder)) == ["01_solo.mcap", "participant.json"]  # no leftovers
+    with client.websocket_connect("/ws") as ws:
+        ws.send_json({"type": "hello", **creds})
+        welcome, loading = ws.receive_json(), ws.receive_json()
+        assert welcome["next"] == 1 and loading["index"] == 1
+        assert loading["trial"]["name"] == "beside_bot"
+        trial = receive_until(ws, "trial")[-1]
+        assert trial["num_players"] == 2
+        ws.send_json({"type": "start"})
+        seen = receive_until(ws, "trial_end")
+        states = [m for m in seen if m["type"] == "state"]
+        # half dropout: the bot is seen for the first half of the trial only
+        assert states[0]["players"][1]["visible"] and not states[-1]["players"][1]["visible"]
+    trajectory = read_trajectory(folder / "02_beside_bot.mcap")
+    assert trajectory.num_players == 2 and trajectory.params.dropout == "half"
+
+
+def test_leaving_before_the_start_offers_the_trial_again(client):
+    with client.websocket_connect("/ws") as ws:
+        creds, _ = join(client, ws)
+    participant = client.server.registry.participants[creds["participant"]]
+    assert wait_for(lambda: participant.connection is None)
+    assert participant.trials == [] and os.listdir(client.out / creds["participant"]) == \
+        ["participant.json"]
+    with client.websocket_connect("/ws") as ws:
+        _, seen = join(client, ws, creds)
+        assert seen[-1]["index"] == 0
+
+
+def test_a_second_connection_takes_over(client):
+    creds = client.post("/api/participants").json()
+    with client.websocket_connect("/ws") as first:
+        join(client, first, creds)
+        first.send_json({"type": "start"})
+        first.receive_json()
+        with client.websocket_connect("/ws") as second:
+            second.send_json({"type": "hello", **creds})
+            assert receive_until(first, "error")[-1]["code"] == "replaced"
+            welcome = second.receive_json()
+            assert welcome["type"] == "welcome" and welcome["next"] == 1
+
+
+def test_wrong_key_is_refused(client):
+    creds = client.post("/api/participants").json()
+    with client.websocket_connect("/ws") as ws:
+        ws.send_json({"type": "hello", "participant": creds["participant"],
+                      "key": "wrong-key-123"})
+        assert ws.receive_json()["code"] == "unauthorized"
+
+
+# ---- files and the experimenter -------------------------------------------------------
+
+
+def test_static_files_and_no_way_out(client):
+    page = client.get("/")
+    assert page.status_code == 200 and "app.js" in page.text
+    assert client.get("/static/vendor/three.module.min.js").status_code == 200
+    for path in ["/static/../server.py", "/static/%2e%2e/server.py", "/static/..%2fserver.py",
+                 "/static//etc/passwd", "/static/../../../../etc/passwd", "/unit/"]:
+        response = client.get(path)
+        assert response.status_code == 404 and "import" not in response.text, path
+
+
+def test_recordings_only_with_the_experimenter_token(client):
+    creds = client.post("/api/participants").json()
+    other = client.post("/api/participants").json()
+    with client.websocket_connect("/ws") as ws:
+        join(client, ws, creds)
+        ws.send_json({"type": "start"})
+        receive_until(ws, "trial_end")
+    url = f"/api/experimenter/recordings/{creds['participant']}/01_solo.mcap"
+    assert client.get(url).status_code == 403
+    assert client.get(url, params={"token": other["key"]}).status_code == 403
+    assert client.get(url, headers={"Authorization": f"Bearer {creds['key']}"}).status_code == 403
+    assert client.get("/experimenter").status_code == 403
+    assert client.get("/api/experimenter/participants").status_code == 403
+    response = client.get(url, params={"token": TOKEN})
+    assert response.status_code == 200 and response.content[:8] == b"\x89MCAP0\r\n"
+    for bad in ["../participant.json", "..%2Fparticipant.json", "participant.json",
+                "01_solo.mcap%00", "01_../../x.mcap"]:
+        response = client.get(f"/api/experimenter/recordings/{creds['participant']}/{bad}",
+                              params={"token": TOKEN})
+        assert response.status_code == 404, bad
+    # a participant sees only their own progress, never another's
+    me = client.get("/api/me", headers={"X-Participant": creds["participant"],
+                                        "X-Participant-Key": creds["key"]}).json()
+    assert me["done"] == 1 and me["trials"][0]["trial"] == "solo"
+    assert client.get("/api/me", headers={"X-Participant": creds["participant"],
+                                          "X-Participant-Key": other["key"]}).status_code == 403
+    table = client.get("/api/experimenter/participants", params={"token": TOKEN}).json()
+    row = next(p for p in table["participants"] if p["participant"] == creds["participant"])
+    assert row["done"] == 1 and row["trials"][0]["download"].endswith("01_solo.mcap")
+    assert {"score", "goals_entered", "coplayer_score", "steps"} <= set(row["trials"][0])
+    assert client.get("/experimenter", params={"token": TOKEN}).status_code == 200
+    stats = client.get("/api/experimenter/stats", params={"token": TOKEN}).json()
+    assert stats["lateness"]["steps"] >= 45 and stats["lateness"]["p99_ms"] < 1000
+
+
+def test_a_restarted_server_knows_its_participants(tmp_path):
+    study = small_study()
+    with TestClient(create_app(study, tmp_path, token=TOKEN, warmup=False)) as c:
+        creds = c.post("/api/participants").json()
+        with c.websocket_connect("/ws") as ws:
+            join(c, ws, creds)
+            ws.send_json({"type": "start"})
+            receive_until(ws, "trial_end")
+    with TestClient(create_app(study, tmp_path, token=TOKEN, warmup=False)) as c:
+        assert c.post("/api/participants").json()["participant"] == "p0002"
+        with c.websocket_connect("/ws") as ws:
+            ws.send_json({"type": "hello", **creds})
+            assert ws.receive_json()["next"] == 1
+
+
+# ---- an agent co-player, through a factory --------------------------------------------
+
+
+AGENT_MODULE = '''
+import numpy as np
+
+class Forward:
+    """An actor (observe_first, select_action, observe) that walks forward."""
+    def observe_first(self, timestep):
+        self.seen = timestep.observation["lidar"].shape
+    def observe(self, action, timestep):
+        pass
+    def select_action(self, observation):
+        return np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+
+def load(path):
+    assert open(path).read() == "checkpoint"
+    return Forward()
+'''
+
+
+def test_agent_coplayer_through_a_factory(tmp_path, monkeypatch):
+    (tmp_path / "study_test_agent.py").write_text(AGENT_MODULE)
+    (tmp_path / "ckpt").write_text("checkpoint")
+    monkeypatch.syspath_prepend(os.fspath(tmp_path))
+    study_file = tmp_path / "agent.toml"
+    study_file.write_text(textwrap.dedent('''
+        [study]
+        name = "agent"
+        [[trials]]
+        name = "beside_agent"
+        task = "four_goals"
+        coplayer = "agent"
+        checkpoint = "ckpt"
+        agent = "study_test_agent:load"
+        length = 30
+    '''))
+    study = load_study(study_file)
+    assert study.trials[0].checkpoint == os.fspath(tmp_path / "ckpt") and study.has_agent
+    with TestClient(create_app(study, tmp_path / "out", token=TOKEN, warmup=False)) as c:
+        with c.websocket_connect("/ws") as ws:
+            creds, seen = join(c, ws)
+            ws.send_json({"type": "start"})
+            receive_until(ws, "trial_end")
+    trajectory = read_trajectory(tmp_path / "out" / "agent" / creds["participant"] /
+                                 "01_beside_agent.mcap")
+    moved = np.linalg.norm(trajectory.positions[-1, 1] - trajectory.positions[0, 1])
+    assert trajectory.num_players == 2 and moved > 1.0
+
+
+def test_the_study_package_does_not_import_the_agent():
+    code = ("import sys; import goalcycle_suite.study.server, goalcycle_suite.study.cli; "
+            "from goalcycle_suite.study import load_study; "
+            f"load_study({os.fspath(EXAMPLE)!r}); "
+            "assert 'agent_mpo' not in sys.modules, 'agent_mpo imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+# ---- the command: loopback by default, Ctrl-C closes every recording -------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_binds_loopback_and_ctrl_c_closes_recordings(tmp_path):
+    from websockets.sync.client import connect
+    import urllib.request
+    study_file = tmp_path / "long.toml"
+    study_file.write_text(f'[study]\nname = "long"\n[[trials]]\nname = "solo"\n'
+                          f'probe = "{SOLO}"\nlength = 3000\n')
+    port = free_port()
+    env = dict(os.environ, GOALCYCLE_STUDY_TOKEN=TOKEN)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "goalcycle_suite.study", "serve", os.fspath(study_file),
+         "--port", str(port), "--out", os.fspath(tmp_path / "out"), "--no-warmup"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        assert wait_for(lambda: _get(base + "/api/study") is not None, timeout=60)
+        # bound to loopback only: the machine's other addresses do not answer
+        listening = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout \
+            if _has("ss") else ""
+        if listening:
+            line = next(l for l in listening.splitlines() if f":{port} " in l)
+            assert f"127.0.0.1:{port}" in line
+        request = urllib.request.Request(base + "/api/participants", method="POST")
+        creds = json.loads(urllib.request.urlopen(request, timeout=10).read())
+        with connect(f"ws://127.0.0.1:{port}/ws") as ws:
+            ws.send(json.dumps({"type": "hello", **creds}))
+            while json.loads(ws.recv(timeout=30))["type"] != "trial":
+                pass
+            ws.send(json.dumps({"type": "keys", "keys": ["w"]}))
+            ws.send(json.dumps({"type": "start"}))
+            for _ in range(30):
+                assert json.loads(ws.recv(timeout=10))["type"] == "state"
+            process.send_signal(signal.SIGINT)
+            output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0, output
+    assert "experimenter: http://127.0.0.1:" in output and TOKEN in output
+    folder = tmp_path / "out" / "long" / creds["participant"]
+    trajectory = read_trajectory(folder / "01_solo.mcap")  # finished cleanly: no truncation
+    assert trajectory.end_reason == "close" and not trajectory.complete
+    assert trajectory.num_steps >= 30 and trajectory.source == "human"
+    row = json.loads((folder / "participant.json").read_text())["trials"][0]
+    assert row["status"] == "interrupted"
+
+
+def _has(command: str) -> bool:
+    from shutil import which
+    return which(command) is not None
+
+
+def _get(url):
+    import urllib.error
+    import urllib.request
+    try:
+        return urllib.request.urlopen(url, timeout=2).read()
+    except (urllib.error.URLError, OSError):
+        return None
