@@ -18,14 +18,17 @@ Auto-reset (dm_env's convention, and Gymnasium's "next step" autoreset), per wor
   - before the first `reset()`, `step` resets every world in the same way.
 
 What is done for all B worlds at once: the actions are checked (a non-finite entry
-raises ValueError naming the world and the entry before any world has moved) and
-clipped to [-1, 1] in one call; observations, rewards, discounts and step types are
-written into stacked buffers (no per-world mapping or TimeStep is built). The rest of a
-world's step (physics, the co-player's controller, scoring, the AVATAR sensor, the
-LIDAR) runs through that world's own task, the code a single environment runs, so that
-the worlds cannot drift from it; benchmarks/vector_speed.py measures what this gains
-and what bounds it (MuJoCo's `rollout` module does not keep the solver's warm start
-between calls, so it cannot step these worlds a control step at a time bit for bit).
+raises ValueError naming the world and the entry before any world has moved; each
+world's task clips its row to [-1, 1], as a single environment does), and
+observations, rewards, discounts and step types are written into stacked buffers (no
+per-world mapping or TimeStep is built). The rest of a world's step (physics, the
+co-player's controller, scoring, the AVATAR sensor, the LIDAR) runs through that
+world's own task, the code a single environment runs, so that the worlds cannot drift
+from it. benchmarks/vector_speed.py measures it: that rest is nearly all of a step,
+and MuJoCo's own work for 16 worlds (mj_step and the LIDAR's mj_multiRay) alone runs
+at only about 1.5x a single environment's steps/s per core. MuJoCo's `rollout` module
+is slower here and returns no solver warm start, so it cannot step these worlds a
+control step at a time bit for bit.
 """
 
 from __future__ import annotations
@@ -142,7 +145,6 @@ class VectorEnv:
         self._step_type = np.zeros(num_envs, dtype=np.int8)
         self._reward = np.zeros(num_envs)
         self._discount = np.ones(num_envs)
-        self._clipped = np.zeros((num_envs, self._action_dim))
         self._needs_reset = np.ones(num_envs, dtype=bool)
 
     # ---- what a caller reads ----------------------------------------------------------
@@ -192,8 +194,8 @@ class VectorEnv:
         return self._batch()
 
     def step(self, actions) -> VectorTimeStep:
-        """Steps every world with its row of `actions` ((B, action_dim), clipped to
-        [-1, 1]); worlds whose last step was LAST (or that were never reset) are reset
+        """Steps every world with its row of `actions` ((B, action_dim), finite, clipped
+        to [-1, 1]); worlds whose last step was LAST (or that were never reset) are reset
         instead and ignore their row."""
         actions = np.asarray(actions, dtype=np.float64)
         expected = (self._num_envs, self._action_dim)
@@ -203,19 +205,18 @@ class VectorEnv:
         resetting = self._needs_reset
         stepping = ~resetting
         finite = np.isfinite(actions)
-        if not finite[stepping].all():
+        if not finite.all() and not finite[stepping].all():
             bad = np.argwhere(~finite & stepping[:, None])
             where = ", ".join(f"actions[{b}, {i}]={actions[b, i]}" for b, i in bad[:8])
             raise ValueError(f"non-finite action entries: {where}; expected finite values "
                              f"in [-1, 1] (no world was stepped)")
-        clipped = np.clip(actions, -1.0, 1.0, out=self._clipped)
         step_type, reward, discount = self._step_type, self._reward, self._discount
         envs, rows = self._envs, self._rows
         for b in range(self._num_envs):
             if resetting[b]:
                 self._reset_world(b)
                 continue
-            kind, r, d = envs[b].step_into(clipped[b], rows[b])
+            kind, r, d = envs[b].step_into(actions[b], rows[b])  # the task clips
             step_type[b] = kind
             reward[b] = r
             discount[b] = d

@@ -9,13 +9,12 @@ import warnings
 import numpy as np
 import pytest
 
-gymnasium = pytest.importorskip("gymnasium")
-pytest.importorskip("shimmy")
+import gymnasium
+from gymnasium.utils.env_checker import check_env
 
-import goalcycle_suite.gym as gc_gym  # noqa: E402  (registers the ids)
-from goalcycle_suite import suite  # noqa: E402
-from goalcycle_suite.vector import VectorEnv  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
+import goalcycle_suite.gym as gc_gym  # registers the ids
+from goalcycle_suite import suite
+from goalcycle_suite.vector import VectorEnv
 
 ID = "GoalCycle3D/five_goals-v0"
 
