@@ -12,6 +12,7 @@ const $ = (id) => document.getElementById(id);
 
 // What the tests (and a curious experimenter) can read: window.study.
 const study = window.study = {
+  scene: null,
   info: null, participant: null, trial: null, state: null, states: 0, errors: [],
   phase: "loading", done: false, frames: 0,
 };
@@ -24,6 +25,7 @@ const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDraw
 renderer.setPixelRatio(1);
 renderer.setSize(640, 480, false);
 const scene = new THREE.Scene();
+study.scene = scene;
 scene.background = new THREE.Color().setRGB(0.61, 0.76, 0.9, THREE.SRGBColorSpace);
 scene.add(new THREE.HemisphereLight(0xffffff, 0x606060, 2.2));
 const sun = new THREE.DirectionalLight(0xffffff, 1.6);
@@ -177,9 +179,14 @@ function showState(message, state) {
     `: ${p.score}` + (i > 0 && !p.visible ? " (gone)" : "")).join("   ");
 }
 
-function frame() {
+function render() {
   renderer.render(scene, camera);
   study.frames += 1;
+}
+study.render = render;
+
+function frame() {
+  render();
   requestAnimationFrame(frame);
 }
 
