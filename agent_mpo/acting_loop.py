@@ -7,8 +7,11 @@ and reports their CT, and asks for the next set. `step()` advances it by one tra
 environment step, doing whichever of those comes next, so a launcher decides only how
 many steps to take and when to stop:
 
-  embedded (agent_mpo/run.py): one world in the actor thread, until --steps;
-  Ray (agent_mpo/distributed.py): each EnvWorker steps its worlds in turn, in chunks.
+  embedded (agent_mpo/run.py): the actor thread's worlds, until --steps;
+  Ray (agent_mpo/distributed.py): each EnvWorker's worlds, in chunks.
+
+Both act for config.envs_per_actor worlds at once (`TrainingWorlds`): every world takes
+one step per round, and the decisions due in that round are one batched network step.
 
 What a launcher keeps for itself goes through two small interfaces: `Orchestrator`
 (next_assignment, report: a local agent_mpo.adr.Orchestrator or a Ray actor's proxy) and
@@ -22,6 +25,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from agent_mpo.actor import ActorGroup
 from agent_mpo.adr import Assignment, training_ct
 from agent_mpo.config import MPOConfig
 
@@ -89,6 +93,11 @@ class TrainingWorld:
 
     def step(self) -> None:
         """One training step; the episode, the task or the training CT as they come."""
+        self.finish_step(self._actor.select_action(self.observation_to_act()))
+
+    def observation_to_act(self):
+        """The observation the next step acts on (starting a set or an episode first if
+        one is due); `finish_step(action)` then takes the step."""
         if self._env is None:
             self._assignment = self._orchestrator.next_assignment()
             self._env = self._make_env(self._config, self._assignment)
@@ -97,7 +106,11 @@ class TrainingWorld:
             self._timestep = self._env.reset()
             self._actor.observe_first(self._timestep)
             self._score, self._seen, self._steps_in_episode = 0.0, 0, 0
-        action = self._actor.select_action(self._timestep.observation)
+        return self._timestep.observation
+
+    def finish_step(self, action) -> None:
+        """Steps the world with the actor's `action` for observation_to_act()'s
+        observation; ends the episode, the set and its training CT as they come."""
         self._timestep = self._env.step(action)
         self._actor.observe(action, self._timestep)
         self._score += float(self._timestep.reward)
@@ -126,6 +139,44 @@ class TrainingWorld:
         if self._env is not None:
             self._env.close()
         self._env, self._assignment, self._timestep = None, None, None
+
+
+class TrainingWorlds:
+    """config.envs_per_actor training worlds acting together: each world has its own
+    actor (state, random stream, adder), and the worlds' decisions are taken in one
+    batched network step (agent_mpo.actor.ActorGroup). One `step()` is one step of every
+    world; a world whose set ends runs its training CT then, as it would alone."""
+
+    def __init__(self, worlds: list[TrainingWorld], actors):
+        if len(worlds) != len(actors):
+            raise ValueError(f"{len(worlds)} worlds for {len(actors)} actors")
+        self.worlds, self.actors = worlds, actors
+
+    def step(self) -> None:
+        actions = self.actors.select_actions([w.observation_to_act() for w in self.worlds])
+        for world, action in zip(self.worlds, actions):
+            world.finish_step(action)
+
+    def update(self) -> None:
+        """The actors take the newest parameters."""
+        self.actors.update()
+
+    def close(self) -> None:
+        for world in self.worlds:
+            world.close()
+
+
+def training_worlds(config: MPOConfig, make_actor: Callable[[int], Any],
+                    orchestrator: Orchestrator, progress: Progress,
+                    make_ct_actor: Callable[[Assignment], Any],
+                    make_env: Callable[[MPOConfig, Assignment], Any] | None = None
+                    ) -> TrainingWorlds:
+    """The launchers' acting: config.envs_per_actor worlds, the k-th acting with
+    `make_actor(k)` (an agent_mpo.actor.Actor with its adder), deciding together."""
+    actors = ActorGroup([make_actor(k) for k in range(config.envs_per_actor)])
+    worlds = [TrainingWorld(config, actor, orchestrator, progress, make_ct_actor, make_env)
+              for actor in actors.actors]
+    return TrainingWorlds(worlds, actors)
 
 
 class _CountingActor:

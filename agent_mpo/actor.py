@@ -5,12 +5,13 @@ first observation. It samples u ~ N(mean, stddev) and sends tanh(u) to the envir
 with `deterministic=True` it sends tanh(mean) (evaluation). `belief` is the torso's
 output at the last step (the LSTM's hidden state), which the neural probes record.
 
-Acting runs the networks' function in NumPy (`acting_weights`, `acting_step`), one
-observation at a time. At batch 1 an XLA call costs more than its arithmetic, and it
-shares XLA's runtime and thread pool with a learner in the same process: on the 2-core
-machine the jit-compiled step took 1.0 ms alone and 2.3 ms beside the learner's thread,
-this one 0.31 ms and 0.37 ms (with one BLAS thread: agent_mpo.process_settings). tests/test_agent_core.py checks it against the learner's
-unroll and the policy head, for the LSTM and the MLP core.
+Acting runs the networks' function in NumPy (`acting_weights`, `acting_step`), for a
+batch of worlds at once (`ActorGroup`; one world is a batch of one). At batch 1 an XLA
+call costs more than its arithmetic, and it shares XLA's runtime and thread pool with a
+learner in the same process: on the 2-core machine the jit-compiled step took 1.0 ms
+alone and 2.3 ms beside the learner's thread, this one 0.31 ms and 0.37 ms (with one BLAS
+thread: agent_mpo.process_settings). tests/test_agent_core.py checks it against the
+learner's unroll and the policy head, for the LSTM and the MLP core.
 """
 
 from __future__ import annotations
@@ -65,20 +66,23 @@ def _sigmoid(x):
 
 
 def acting_step(weights: dict[str, np.ndarray], min_stddev: float, carry, lidar, prev_reward):
-    """Networks.torso_step then Networks.policy for one observation, in NumPy:
-    (carry (c, h) of shape (core,), lidar (14, 14, 9), prev_reward ()) ->
-    (new carry, belief, mean, stddev)."""
+    """Networks.torso_step then Networks.policy for a batch of B observations, in NumPy:
+    (carry (c, h) each (B, core), lidar (B, 14, 14, 9), prev_reward (B,)) ->
+    (new carry, belief (B, core), mean (B, A), stddev (B, A)). Every layer is one
+    matrix-matrix product over the batch (the weights are read once for all B)."""
     w = weights
+    batch = lidar.shape[0]
     # The 2x2 "valid" convolution as a dense layer over each cell's 2x2 patch (Encoder).
-    patches = np.concatenate([lidar[:-1, :-1], lidar[1:, :-1], lidar[:-1, 1:], lidar[1:, 1:]],
-                             axis=-1)
+    patches = np.concatenate([lidar[:, :-1, :-1], lidar[:, 1:, :-1], lidar[:, :-1, 1:],
+                              lidar[:, 1:, 1:]], axis=-1)
     x = patches.reshape(-1, patches.shape[-1]) @ w["conv/kernel"] + w["conv/bias"]
-    x = np.maximum(x, 0.0).reshape(-1)
+    x = np.maximum(x, 0.0).reshape(batch, -1)
     kernel = w["linear_0/kernel"]
-    x = x @ kernel[:-1] + np.float32(prev_reward) * kernel[-1] + w["linear_0/bias"]
-    mean = x.mean()
-    variance = max(float(np.mean(x * x) - mean * mean), 0.0)  # flax's fast variance
-    x = (x - mean) / np.float32(math.sqrt(variance + _LAYER_NORM_EPSILON))
+    x = (x @ kernel[:-1] + np.asarray(prev_reward, np.float32).reshape(batch, 1) * kernel[-1]
+         + w["linear_0/bias"])
+    mean = x.mean(axis=-1, keepdims=True)
+    variance = np.maximum(np.mean(x * x, axis=-1, keepdims=True) - mean * mean, 0.0)
+    x = (x - mean) / np.sqrt(variance + np.float32(_LAYER_NORM_EPSILON))  # flax's fast variance
     x = np.tanh(x * w["norm/scale"] + w["norm/bias"])
     x = _elu(x @ w["linear_1/kernel"] + w["linear_1/bias"])
     encoded = x @ w["linear_2/kernel"] + w["linear_2/bias"]
@@ -86,8 +90,8 @@ def acting_step(weights: dict[str, np.ndarray], min_stddev: float, carry, lidar,
         c, h = carry
         z = encoded @ w["lstm/wx"] + h @ w["lstm/wh"] + w["lstm/b"]
         size = c.shape[-1]
-        i, f = _sigmoid(z[:size]), _sigmoid(z[size:2 * size])
-        g, o = np.tanh(z[2 * size:3 * size]), _sigmoid(z[3 * size:])
+        i, f = _sigmoid(z[:, :size]), _sigmoid(z[:, size:2 * size])
+        g, o = np.tanh(z[:, 2 * size:3 * size]), _sigmoid(z[:, 3 * size:])
         c = f * c + i * g
         h = o * np.tanh(c)
         carry, belief = (c, h), h
@@ -152,15 +156,34 @@ class Actor:
         return {**observation, "prev_reward": np.float32(self._window_reward)}
 
     def select_action(self, observation) -> np.ndarray:
-        if self._action is not None and self._held < self._repeat:
-            self._held += 1
-            return self._action
-        observation = self._decision_observation(observation)
+        if self._holding():
+            return self._hold()
+        observation, lidar, prev_reward = self._decision_inputs(observation)
         state_before = self._carry
-        lidar = np.asarray(observation["lidar"], np.float32)
-        self._carry, self._belief, mean, stddev = acting_step(
-            self._weights, self._networks.config.min_stddev, state_before, lidar,
-            observation["prev_reward"])
+        carry, belief, mean, stddev = acting_step(
+            self._weights, self._networks.config.min_stddev,
+            tuple(s[None] for s in state_before), lidar[None], np.reshape(prev_reward, (1,)))
+        return self._decide(observation, state_before, tuple(s[0] for s in carry), belief[0],
+                            mean[0], stddev[0])
+
+    def _holding(self) -> bool:
+        """Whether this step repeats the current action (no decision)."""
+        return self._action is not None and self._held < self._repeat
+
+    def _hold(self) -> np.ndarray:
+        self._held += 1
+        return self._action
+
+    def _decision_inputs(self, observation):
+        """(the observation the decision sees and stores, its LIDAR, its previous reward)."""
+        observation = self._decision_observation(observation)
+        return (observation, np.asarray(observation["lidar"], np.float32),
+                np.float32(observation["prev_reward"]))
+
+    def _decide(self, observation, state_before, carry, belief, mean, stddev) -> np.ndarray:
+        """Samples (or takes the mean of) the decision's action and stores what the adder
+        needs once its reward is known."""
+        self._carry, self._belief = carry, belief
         if self._deterministic:
             raw = mean
         else:
@@ -199,6 +222,9 @@ class Actor:
             self._params = params
             self._weights = acting_weights(self._networks, params)
 
+    def _share_weights(self, other: "Actor") -> None:
+        self._params, self._weights = other._params, other._weights
+
     @property
     def core_state(self):
         """A copy of the recurrent state (c, h), each (1, core_size) as the networks take it."""
@@ -212,3 +238,56 @@ class Actor:
         (-EDAL) the core's output.
         """
         return None if self._belief is None else self._belief.copy()
+
+
+class ActorGroup:
+    """B actors of one parameter source, one per world, deciding together: the worlds
+    whose step is a decision go through one batched `acting_step` (matrix-matrix
+    products), the others repeat their action. Each actor keeps its own recurrent state,
+    random stream and adder, so a group acts as its actors would one by one (up to the
+    float rounding of a batched product)."""
+
+    def __init__(self, actors: list[Actor]):
+        if not actors:
+            raise ValueError("ActorGroup needs at least one actor (got none)")
+        if any(a._networks is not actors[0]._networks for a in actors):
+            raise ValueError("an ActorGroup's actors must share one Networks")
+        self.actors = list(actors)
+        self.update()
+
+    def __len__(self) -> int:
+        return len(self.actors)
+
+    def update(self) -> None:
+        """Takes the source's newest parameters, converted once for all B."""
+        first, *rest = self.actors
+        first.update()
+        for actor in rest:
+            actor._share_weights(first)
+
+    def select_actions(self, observations) -> list[np.ndarray]:
+        """One action per actor, for its world's observation."""
+        if len(observations) != len(self.actors):
+            raise ValueError(f"observations: {len(observations)} given for "
+                             f"{len(self.actors)} actors")
+        actions: list[np.ndarray | None] = [None] * len(self.actors)
+        deciding, inputs = [], []
+        for k, (actor, observation) in enumerate(zip(self.actors, observations)):
+            if actor._holding():
+                actions[k] = actor._hold()
+            else:
+                deciding.append(k)
+                inputs.append(actor._decision_inputs(observation))
+        if deciding:
+            first = self.actors[deciding[0]]
+            before = [self.actors[k]._carry for k in deciding]
+            carry, belief, mean, stddev = acting_step(
+                first._weights, first._networks.config.min_stddev,
+                tuple(np.stack([b[i] for b in before]) for i in range(2)),
+                np.stack([lidar for _, lidar, _ in inputs]),
+                np.array([reward for _, _, reward in inputs], np.float32))
+            for j, k in enumerate(deciding):
+                actions[k] = self.actors[k]._decide(
+                    inputs[j][0], before[j], (carry[0][j], carry[1][j]), belief[j],
+                    mean[j], stddev[j])
+        return actions

@@ -99,6 +99,9 @@ class MPOConfig:
     # Every this many learner steps, the gradient norm of each loss alone (3 backward
     # passes); the other diagnostics come with every step.
     diagnostics_period: int = 100
+    # Worlds each acting thread (embedded) or environment worker (Ray) steps together,
+    # their decisions one batched network step (agent_mpo.acting_loop.TrainingWorlds).
+    envs_per_actor: int = 1
 
     # Training tasks: a parameter set is kept for this many episodes (the paper: 30 to 50),
     # then resampled (ADR) and the three training-CT episodes run with the current policy.
@@ -124,7 +127,8 @@ class MPOConfig:
                              "must lie in [0, 1]")
         for name in ("core_size", "num_samples", "batch_size", "unroll_length",
                      "replay_capacity", "target_update_period", "episodes_per_task",
-                     "adr_update_every", "action_repeat", "diagnostics_period"):
+                     "adr_update_every", "action_repeat", "diagnostics_period",
+                     "envs_per_actor"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
         if self.burn_in < 0:

@@ -3,8 +3,8 @@
 The embedded mode's pieces as Ray actors (the paper's "Training framework": Inferrers,
 a replay buffer, a Learner and the Orchestrator):
 
-  EnvWorker x K    (1 CPU each) steps --envs-per-actor worlds in turn (the one acting
-                   loop, agent_mpo.acting_loop.TrainingWorld), acting
+  EnvWorker x K    (1 CPU each) steps --envs-per-actor worlds together (the one acting
+                   loop, agent_mpo.acting_loop.TrainingWorlds: batched decisions), acting
                    on CPU with parameters fetched from the learner every
                    PARAMETER_REFRESH_STEPS steps (only when a newer set was published);
                    cuts the experience into sequences (SequenceAdder) and ships them to
@@ -309,11 +309,11 @@ class EnvWorker:
     """An environment worker actor: steps its worlds (agent_mpo.acting_loop) in turn, in
     run() chunks."""
 
-    def __init__(self, config_json: dict, seed: int, index: int, incarnation: int, envs: int,
+    def __init__(self, config_json: dict, seed: int, index: int, incarnation: int,
                  replay, learner, orchestrator):
         import ray
 
-        from agent_mpo.acting_loop import TrainingWorld
+        from agent_mpo.acting_loop import training_worlds
         from agent_mpo.actor import Actor
         from agent_mpo.process_settings import limit_blas_threads
         from agent_mpo.networks import Networks
@@ -330,16 +330,13 @@ class EnvWorker:
         self._outbox = _Outbox(config.sequence_length)
         self._progress = _WorkerProgress(self._stop)
         remote_orchestrator = _RemoteOrchestrator(orchestrator)
-        self._actors, self._worlds = [], []
-        for slot in range(envs):
-            actor = Actor(self._networks, lambda: self._params,
-                          adder=make_adder(self._outbox, config),
-                          seed=worker_seed(seed, index, incarnation, slot))
-            self._actors.append(actor)
-            self._worlds.append(TrainingWorld(config, actor, remote_orchestrator,
-                                              self._progress, self._make_ct_actor))
-        self._next_world = 0
-        self._steps = 0          # this incarnation's steps (for the refresh period)
+        self._worlds = training_worlds(
+            config, lambda slot: Actor(self._networks, lambda: self._params,
+                                       adder=make_adder(self._outbox, config),
+                                       seed=worker_seed(seed, index, incarnation, slot)),
+            remote_orchestrator, self._progress, self._make_ct_actor)
+        self._rounds = 0  # this incarnation's steps of all its worlds (for the refresh period)
+        self._refresh_rounds = max(1, PARAMETER_REFRESH_STEPS // config.envs_per_actor)
 
     def _make_ct_actor(self, assignment):
         from agent_mpo.actor import Actor
@@ -366,8 +363,7 @@ class EnvWorker:
         if result is not None:
             version, (ref,) = result
             self._params, self._version = ray.get(ref), version
-            for actor in self._actors:
-                actor.update()
+            self._worlds.update()
 
     def run(self, steps: int) -> dict[str, Any]:
         """`steps` training steps (fewer if stopped) over the worlds in turn, the training
@@ -377,11 +373,9 @@ class EnvWorker:
         out = self._progress.new_chunk()
         try:
             while out["steps"] < steps and not self._stop.is_set():
-                world = self._worlds[self._next_world]
-                self._next_world = (self._next_world + 1) % len(self._worlds)
-                world.step()
-                self._steps += 1
-                if self._steps % PARAMETER_REFRESH_STEPS == 0:
+                self._worlds.step()  # one step of each world
+                self._rounds += 1
+                if self._rounds % self._refresh_rounds == 0:
                     self._refresh()
         finally:
             shipment = self._outbox.drain()
@@ -457,7 +451,7 @@ class _Cluster:
         handle = self._worker_cls.options(
             name=f"env_worker_{index}.{incarnation}",
             runtime_env={"env_vars": actor_env("cpu")}).remote(
-            self.config_json, self.args.seed, index, incarnation, self.args.envs_per_actor,
+            self.config_json, self.args.seed, index, incarnation,
             self.replay, self.learner, self.orchestrator)
         return _WorkerHandle(index, incarnation, handle)
 
@@ -505,7 +499,7 @@ def _load(config: MPOConfig, logdir: str, seed: int):
 
 def train_distributed(args, config: MPOConfig) -> int:
     """run.py --distributed ray: trains until --steps environment steps; 0 on success."""
-    for name in ("num_actors", "envs_per_actor"):
+    for name in ("num_actors",):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     counters, state, orchestrator_state = _load(config, args.logdir, args.seed)
@@ -602,7 +596,7 @@ def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
     import ray
     from ray.exceptions import RayActorError, RayTaskError
     counters = progress.counters
-    chunk = CHUNK_STEPS_PER_ENV * args.envs_per_actor
+    chunk = CHUNK_STEPS_PER_ENV * cluster.config.envs_per_actor
     start_steps, start_time = counters["env_steps"], time.time()
     last_log = last_checkpoint = time.time()
     learner_steps, metrics, moved = 0, {}, []

@@ -35,7 +35,7 @@ import numpy as np
 import tqdm
 
 from agent_mpo import checkpoint
-from agent_mpo.acting_loop import TrainingWorld
+from agent_mpo.acting_loop import training_worlds
 from agent_mpo.actor import Actor
 from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
 from agent_mpo.adr import Orchestrator
@@ -79,8 +79,10 @@ def parse_args(argv=None):
                              "workers, replay, learner and orchestrator as Ray actors")
     parser.add_argument("--num-actors", type=int, default=2,
                         help="with --distributed ray: environment worker actors")
-    parser.add_argument("--envs-per-actor", type=int, default=1,
-                        help="with --distributed ray: environments each worker steps")
+    parser.add_argument("--envs-per-actor", type=int, default=None,
+                        help="worlds the actor thread (or each Ray worker) steps together, "
+                             "their decisions one batched network step (default: the "
+                             "preset's envs_per_actor)")
     parser.add_argument("--ray-address", default=None,
                         help="with --distributed ray: an existing cluster's address (default: "
                              "start Ray on this machine, listening on localhost only)")
@@ -89,7 +91,7 @@ def parse_args(argv=None):
                              "(default: all)")
     args = parser.parse_args(argv)
     for name in ("steps", "num_actors", "envs_per_actor"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
     if args.num_cpus is not None and args.num_cpus < 1:
         parser.error(f"--num-cpus={args.num_cpus} must be >= 1")
@@ -188,30 +190,34 @@ PARAMETER_REFRESH_STEPS = 100  # the actor's steps between taking the learner's 
 
 
 def act(training: Training, seed: int, total_steps: int, make_env=None) -> None:
-    """The actor thread: the acting loop in one world until --steps (the last episode
-    stops at the step budget), taking the learner's parameters every 100 steps and
-    waiting while the learner is behind config.samples_per_insert."""
+    """The actor thread: the acting loop in config.envs_per_actor worlds until --steps
+    (the last episodes stop at the step budget), taking the learner's parameters every
+    100 steps and waiting while the learner is behind config.samples_per_insert."""
     try:
         config = training.config
-        actor = Actor(training.networks, training.learner.get_variables,
-                      adder=make_adder(training.replay, config), seed=seed)
-        # The training-CT episodes use the current policy as it acts in training (sampling).
-        world = TrainingWorld(
-            config, actor, orchestrator=training, progress=training,
+        # World k's actor is seeded seed + k: one world acts as the single-world run did.
+        worlds = training_worlds(
+            config, lambda k: Actor(training.networks, training.learner.get_variables,
+                                    adder=make_adder(training.replay, config), seed=seed + k),
+            orchestrator=training, progress=training,
+            # The training-CT episodes use the current policy as it acts in training.
             make_ct_actor=lambda assignment: Actor(
                 training.networks, training.learner.get_variables(), seed=seed),
             make_env=make_env)
+        refresh_rounds = max(1, PARAMETER_REFRESH_STEPS // config.envs_per_actor)
         limiter, replay = training.rate_limiter, training.replay
+        rounds = 0
         try:
             while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
                 if not limiter.can_insert(len(replay), replay.inserted):
                     time.sleep(0.002)  # the learner is behind samples_per_insert
                     continue
-                world.step()
-                if training.counters["env_steps"] % PARAMETER_REFRESH_STEPS == 0:
-                    actor.update()
+                worlds.step()
+                rounds += 1
+                if rounds % refresh_rounds == 0:
+                    worlds.update()
         finally:
-            world.close()
+            worlds.close()
     except BaseException as e:  # surfaced by the main thread
         training.errors.append(e)
         training.stop.set()
@@ -263,6 +269,8 @@ def resolve_config(args) -> MPOConfig:
     if args.task:
         config = config.replace(task=args.task)
     config = config.replace(**parse_overrides(args.overrides, config))
+    if args.envs_per_actor is not None:
+        config = config.replace(envs_per_actor=args.envs_per_actor)
     return prepare_logdir(config, args.logdir)
 
 
@@ -270,9 +278,11 @@ def prepare_logdir(config: MPOConfig, logdir: str) -> MPOConfig:
     """Writes `config` to logdir/config.json, or the configuration of the run the logdir
     already holds (which is then resumed as saved); returns the one to train with."""
     saved = checkpoint.latest_config(logdir)
-    if saved is not None and saved.replace(task=config.task) != config.replace(task=config.task):
+    # How many worlds act together is chosen per launch, as the number of Ray workers is.
+    launch = {"task": config.task, "envs_per_actor": config.envs_per_actor}
+    if saved is not None and saved.replace(**launch) != config:
         print(f"note: {logdir} holds a run with another configuration; resuming it as saved")
-        config = saved
+        config = saved.replace(envs_per_actor=config.envs_per_actor)
     os.makedirs(logdir, exist_ok=True)
     with open(os.path.join(logdir, "config.json"), "w") as f:
         json.dump(config.to_json(), f, indent=2)

@@ -1,7 +1,12 @@
 """Environment steps per hour: the embedded mode against Ray with K environment workers.
 
-    python benchmarks/distributed_speed.py [--preset cpu] [--workers 1 2] [--seconds 75]
-                                          [--repeats 1]
+    python benchmarks/distributed_speed.py [--preset cpu] [--workers 1 2] [--envs 1 4]
+                                          [--seconds 75] [--repeats 1] [--set KEY=VALUE]
+
+--envs B: each acting thread (embedded) or Ray worker steps B worlds together, their
+decisions one batched network step (run.py --envs-per-actor); every mode is measured at
+every B. --set passes configuration overrides to run.py (e.g. samples_per_insert=0 to
+measure acting without the learner's rate limit).
 
 Every configuration is a fresh `agent_mpo/run.py` process (the Ray ones start their own
 local Ray session) training from scratch in a temporary logdir; configurations take turns
@@ -59,13 +64,15 @@ def cpu_seconds(pid: int) -> float:
 
 
 def measure(preset: str, workers: int | None, seconds: float, warmup_timeout: float,
-            cache: str, seed: int) -> dict:
+            cache: str, seed: int, envs: int = 1, overrides: tuple[str, ...] = ()) -> dict:
     """One run: (environment steps/s, learner updates/s) over `seconds` after warm-up.
     workers=None: the embedded mode."""
     logdir = tempfile.mkdtemp(prefix="gc_bench_", dir="/tmp")  # short: Ray's socket paths
     command = [sys.executable, "agent_mpo/run.py", "--preset", preset, "--steps", "1000000000",
                "--logdir", logdir, "--log-every", "1", "--seed", str(seed),
-               "--checkpoint-every", "1e9"]
+               "--checkpoint-every", "1e9", "--envs-per-actor", str(envs)]
+    for override in overrides:
+        command += ["--set", override]
     if workers is not None:
         command += ["--distributed", "ray", "--num-actors", str(workers)]
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache,
@@ -115,22 +122,27 @@ def main(argv=None) -> int:
                         help="Ray environment workers (K) to measure beside the embedded mode")
     parser.add_argument("--seconds", type=float, default=75.0,
                         help="measured wall-clock seconds per run, after warm-up")
+    parser.add_argument("--envs", type=int, nargs="+", default=[1],
+                        help="worlds per acting thread / Ray worker (run.py --envs-per-actor)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="a run.py configuration override")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--warmup-timeout", type=float, default=400.0)
     args = parser.parse_args(argv)
-    if args.seconds <= 0 or args.repeats < 1 or min(args.workers) < 1:
+    if args.seconds <= 0 or args.repeats < 1 or min(args.workers) < 1 or min(args.envs) < 1:
         parser.error(f"--seconds={args.seconds} must be > 0, --repeats={args.repeats} >= 1, "
-                     f"--workers={args.workers} each >= 1")
-    configs = [None] + list(args.workers)
+                     f"--workers={args.workers} and --envs={args.envs} each >= 1")
+    configs = [(workers, envs) for envs in args.envs for workers in [None] + list(args.workers)]
     results: dict = {c: [] for c in configs}
     cache = tempfile.mkdtemp(prefix="gc_bench_jax_cache_")
     load_before = os.getloadavg()
     try:
         for repeat in range(args.repeats):
             for config in configs:
-                name = "embedded" if config is None else f"ray K={config}"
-                result = measure(args.preset, config, args.seconds, args.warmup_timeout,
-                                 cache, seed=repeat)
+                workers, envs = config
+                name = ("embedded" if workers is None else f"ray K={workers}") + f" B={envs}"
+                result = measure(args.preset, workers, args.seconds, args.warmup_timeout,
+                                 cache, seed=repeat, envs=envs, overrides=tuple(args.overrides))
                 results[config].append(result)
                 print(f"repeat {repeat + 1}/{args.repeats} {name}: {result['env']:.0f} env "
                       f"steps/s, {result['learner']:.1f} learner updates/s, "
@@ -141,17 +153,21 @@ def main(argv=None) -> int:
     load_after = os.getloadavg()
 
     median = lambda config, key: statistics.median(r[key] for r in results[config])
-    base = median(None, "env")
-    print(f"preset {args.preset}, {args.seconds:.0f} s per run after warm-up, medians of "
+    base = median(configs[0], "env")
+    overrides = f" with {' '.join(args.overrides)}" if args.overrides else ""
+    print(f"preset {args.preset}{overrides}, {args.seconds:.0f} s per run after warm-up, medians of "
           f"{args.repeats} repeat(s); {os.cpu_count()} CPUs; load average (1 min) "
           f"{load_before[0]:.1f} before, {load_after[0]:.1f} after\n")
-    print("| mode | env workers | env steps/s | env steps/hour | learner updates/s "
-          "| vs embedded | cores used | env steps per CPU-second |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| mode | env workers | worlds each (B) | env steps/s | env steps/hour "
+          "| learner updates/s | vs embedded B=" f"{configs[0][1]} | cores used "
+          "| env steps per CPU-second |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for config in configs:
+        workers, envs = config
         env_rate = median(config, "env")
-        print(f"| {'embedded' if config is None else 'ray'} | {1 if config is None else config} "
-              f"| {env_rate:,.0f} | {env_rate * 3600:,.0f} | {median(config, 'learner'):,.1f} "
+        print(f"| {'embedded' if workers is None else 'ray'} | {1 if workers is None else workers} "
+              f"| {envs} | {env_rate:,.0f} | {env_rate * 3600:,.0f} "
+              f"| {median(config, 'learner'):,.1f} "
               f"| {env_rate / base:.2f}x | {median(config, 'cores'):.2f} "
               f"| {median(config, 'per_cpu'):,.0f} |")
     return 0

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from agent_mpo import losses
-from agent_mpo.actor import Actor, acting_step, acting_weights
+from agent_mpo.actor import Actor, ActorGroup, acting_step, acting_weights
 from agent_mpo.config import ABLATIONS, PRESETS, get_config
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks, embed_action
@@ -241,19 +241,72 @@ def test_numpy_acting_step_equals_the_networks_torso_step_and_policy(preset, abl
     torso_step = jax.jit(networks.torso_step)
     policy = jax.jit(networks.policy)
     carry = networks.initial_state(1)
-    np_carry = tuple(np.zeros(networks.config.core_size, np.float32) for _ in range(2))
+    np_carry = tuple(np.zeros((1, networks.config.core_size), np.float32) for _ in range(2))
     for observation in env_observations[:7]:
         carry, belief = torso_step(params, carry, observation["lidar"][None],
                                    observation["prev_reward"][None])
         mean, stddev = policy(params, belief)
         np_carry, np_belief, np_mean, np_stddev = acting_step(
-            weights, networks.config.min_stddev, np_carry, observation["lidar"],
-            observation["prev_reward"])
-        np.testing.assert_allclose(np_belief, belief[0], atol=2e-5, rtol=1e-4)
-        np.testing.assert_allclose(np_carry[0], carry[0][0], atol=2e-5, rtol=1e-4)
-        np.testing.assert_allclose(np_mean, mean[0], atol=2e-5, rtol=1e-4)
-        np.testing.assert_allclose(np_stddev, stddev[0], atol=2e-5, rtol=1e-4)
+            weights, networks.config.min_stddev, np_carry, observation["lidar"][None],
+            observation["prev_reward"][None])
+        np.testing.assert_allclose(np_belief, belief, atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_carry[0], carry[0], atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_mean, mean, atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(np_stddev, stddev, atol=2e-5, rtol=1e-4)
     assert np.abs(np_belief).max() > 0.05 and np.ptp(np_stddev) > 0
+
+
+def test_an_actor_group_acts_as_its_actors_would_one_by_one(smoke):
+    """Batched acting (ActorGroup) over worlds at different points of their episodes and
+    of their action repeats: the same actions, states and replay as each actor alone."""
+    networks, params = smoke
+    networks = Networks(SMOKE.replace(action_repeat=3), ACTION_DIM)
+    rng = np.random.default_rng(11)
+    worlds, steps = 3, 14
+    observations = [[random_observation(rng) for _ in range(steps)] for _ in range(worlds)]
+    rewards = rng.integers(-1, 2, size=(worlds, steps)).astype(float)
+    episode_lengths = (5, 7, 14)  # the worlds' episodes end at different steps
+
+    def drive(select, actors, replays):
+        out = []
+        for i in range(steps):
+            for w, actor in enumerate(actors):
+                if i % episode_lengths[w] == 0:
+                    actor.observe_first(dm_env.restart(observations[w][i]))
+            actions = select([observations[w][i] for w in range(worlds)])
+            for w, actor in enumerate(actors):
+                nxt = observations[w][min(i + 1, steps - 1)]
+                end = (i + 1) % episode_lengths[w] == 0
+                step = (dm_env.truncation if end else dm_env.transition)(rewards[w][i], nxt)
+                actor.observe(actions[w], step)
+            out.append(np.stack(actions))
+        return np.stack(out), replays
+
+    def actors_and_replays():
+        replays = [SequenceReplay(32, 4, SMOKE.core_size) for _ in range(worlds)]
+        actors = [Actor(networks, params, adder=SequenceAdder(r), seed=20 + w)
+                  for w, r in enumerate(replays)]
+        return actors, replays
+
+    alone, alone_replays = actors_and_replays()
+    expected, expected_data = drive(
+        lambda obs: [a.select_action(o) for a, o in zip(alone, obs)], alone, alone_replays)
+    together, together_replays = actors_and_replays()
+    group = ActorGroup(together)
+    actions, data = drive(group.select_actions, together, together_replays)
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
+    assert np.abs(np.diff(actions, axis=0)).max() > 1e-3  # it acted, and changed its mind
+    for got, want in zip(data, expected_data):
+        assert len(got) == len(want) > 0
+        np.testing.assert_allclose(got._state[:len(got)], want._state[:len(want)], atol=1e-4)
+        for field in ("action", "prev_reward", "reward", "discount", "behaviour_log_prob",
+                      "acted"):
+            np.testing.assert_allclose(got._data[field], want._data[field], atol=1e-4,
+                                       err_msg=field)
+    with pytest.raises(ValueError, match="observations: 2 given for 3 actors"):
+        group.select_actions(observations[0][:2])
+    with pytest.raises(ValueError, match="at least one actor"):
+        ActorGroup([])
 
 
 def test_sampled_actions_carry_their_log_probability_and_depend_on_the_seed(smoke):
