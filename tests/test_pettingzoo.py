@@ -8,15 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pettingzoo.test import parallel_api_test  # the test extra installs pettingzoo
 
-pytest.importorskip("pettingzoo")
-
-from pettingzoo.test import parallel_api_test  # noqa: E402
-
-from goalcycle_suite import suite  # noqa: E402
-from goalcycle_suite.bots.expert import ExpertBot  # noqa: E402
-from goalcycle_suite.pettingzoo import parallel_env  # noqa: E402
-from goalcycle_suite.tasks import game  # noqa: E402
+from goalcycle_suite import suite
+from goalcycle_suite.bots.expert import ExpertBot
+from goalcycle_suite.pettingzoo import parallel_env
+from goalcycle_suite.tasks import game
 
 
 def _random_actions(env, rng):
