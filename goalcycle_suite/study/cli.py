@@ -29,6 +29,11 @@ def serve(args) -> int:
 
     from goalcycle_suite.study.server import create_app
     study = load_study(args.study)
+    if args.nice is not None:
+        try:  # a negative value needs root or CAP_SYS_NICE
+            os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+        except OSError as error:
+            print(f"warning: --nice {args.nice}: {error}", file=sys.stderr)
     token = os.environ.get("GOALCYCLE_STUDY_TOKEN") or None
     app = create_app(study, args.out, token=token, warmup=not args.no_warmup)
     server = app.state.study_server
@@ -63,6 +68,11 @@ def main(argv=None) -> int:
                    help="output folder; recordings go to OUT/<study name>/<participant>/")
     p.add_argument("--no-warmup", action="store_true",
                    help="skip building and stepping the first trial's world at start")
+    p.add_argument("--nice", type=int, default=None,
+                   help="the server's scheduling priority (e.g. -10, with root or "
+                        "CAP_SYS_NICE, on a machine that is also busy with other work: the "
+                        "steps are due every 33 ms and their lateness is mostly waiting "
+                        "for a CPU)")
     p.add_argument("--log-level", default="warning",
                    choices=["critical", "error", "warning", "info", "debug"])
     c = sub.add_parser("check", help="parse a study file and print its trials")

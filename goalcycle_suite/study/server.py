@@ -31,9 +31,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime
+import gc
 import hashlib
 import json
 import logging
+import math
 import os
 import re
 import secrets
@@ -63,6 +65,8 @@ HELLO_TIMEOUT = 30.0     # seconds a connection has to say who it is
 SEND_TIMEOUT = 10.0      # seconds a send may wait on a client that does not read
 MAX_BEHIND = 3           # periods late before the schedule restarts instead of catching up
 LATENESS_WINDOW = 200_000
+FULL_GC_EVERY = 4        # closed worlds between full garbage collections
+FULL_GC_NEVER = 10**9    # gc threshold 2: no automatic full collection
 
 
 def _now() -> str:
@@ -155,6 +159,16 @@ class Lateness:
         self.samples: deque[float] = deque(maxlen=window)
         self.steps = 0
         self.restarts = 0
+        self.gc_pauses: deque[tuple[float, int]] = deque(maxlen=10_000)
+        self._gc_start: float | None = None
+
+    def gc_callback(self, phase: str, info: dict) -> None:
+        """gc.callbacks hook: the collector's pauses go in the stats too."""
+        if phase == "start":
+            self._gc_start = time.perf_counter()
+        elif self._gc_start is not None:
+            self.gc_pauses.append((time.perf_counter() - self._gc_start, info["generation"]))
+            self._gc_start = None
 
     def add(self, seconds: float) -> None:
         self.samples.append(seconds)
@@ -162,11 +176,16 @@ class Lateness:
 
     def reset(self) -> None:
         self.samples.clear()
+        self.gc_pauses.clear()
         self.steps = self.restarts = 0
 
     def summary(self) -> dict:
         values = np.asarray(self.samples, dtype=float) * 1e3
-        out = {"steps": self.steps, "samples": int(values.size), "restarts": self.restarts}
+        pauses = [p for p, _ in self.gc_pauses]
+        out = {"steps": self.steps, "samples": int(values.size), "restarts": self.restarts,
+               "gc_collections": len(pauses),
+               "gc_full_collections": sum(1 for _, g in self.gc_pauses if g == 2),
+               "gc_max_ms": 1e3 * max(pauses, default=0.0)}
         if values.size:
             out.update({"p50_ms": float(np.percentile(values, 50)),
                         "p99_ms": float(np.percentile(values, 99)),
@@ -176,6 +195,35 @@ class Lateness:
 
 def _coplayer_score(world: TrialWorld) -> float | None:
     return world.final_scores[1] if len(world.final_scores) > 1 else None
+
+
+class Phases:
+    """Spreads the worlds' steps over the control period: each playing world takes the
+    least used of SLOTS phase slots (in bit-reversed order, so that a few worlds lie far
+    apart), and steps at epoch + slot * period / SLOTS + k * period. Worlds that started
+    together would otherwise all be due at once, the last one a whole queue late."""
+
+    SLOTS = 32
+
+    def __init__(self, period: float = dims.CONTROL_TIMESTEP, epoch: float = 0.0):
+        self.period, self.epoch = period, epoch
+        self.used = [0] * self.SLOTS
+        bits = self.SLOTS.bit_length() - 1
+        self.order = [int(format(k, f"0{bits}b")[::-1], 2) for k in range(self.SLOTS)]
+
+    def take(self) -> int:
+        slot = min(self.order, key=lambda k: self.used[k])  # first of the least used
+        self.used[slot] += 1
+        return slot
+
+    def release(self, slot: int) -> None:
+        self.used[slot] -= 1
+
+    def first_due(self, slot: int, now: float) -> float:
+        """The slot's first step time at least one period from `now`."""
+        offset = self.epoch + slot * self.period / self.SLOTS
+        cycles = math.ceil((now + self.period - offset) / self.period)
+        return offset + cycles * self.period
 
 
 class Connection:
@@ -345,6 +393,8 @@ class Connection:
             row = participant.finish_trial(index, trial, "completed", recorded, summary,
                                            started)
             self.world = None
+            del world
+            self.server.world_closed()
             await self.send({"type": "trial_end", "index": index, "score": row["score"],
                              "goals_entered": row["goals_entered"], "steps": row["steps"],
                              "next": participant.next_index < count})
@@ -379,7 +429,14 @@ class Connection:
         loop = asyncio.get_running_loop()
         stats, period = self.server.lateness, dims.CONTROL_TIMESTEP
         current = self.participant.current
-        due = loop.time() + period
+        slot = self.server.phases.take()
+        try:
+            await self._steps(world, receiver, loop, stats, period, current,
+                              self.server.phases.first_due(slot, loop.time()))
+        finally:
+            self.server.phases.release(slot)
+
+    async def _steps(self, world, receiver, loop, stats, period, current, due) -> None:
         while not world.done:
             delay = due - loop.time()
             if delay > 0:
@@ -409,6 +466,8 @@ class Connection:
         current = participant.current or {}
         if recorded is None:  # not started: the trial is offered again
             participant.current = None
+            del world
+            self.server.world_closed()
             return
         try:
             summary = trial_summary(recorded)
@@ -418,6 +477,8 @@ class Connection:
         index = current.get("index", participant.next_index)
         participant.finish_trial(index, world.trial, "completed" if complete else "interrupted",
                                  recorded, summary, current.get("started", _now()))
+        del world
+        self.server.world_closed()
 
     async def stop(self) -> None:
         """Ends this connection's session (its trial is recorded as interrupted)."""
@@ -438,12 +499,25 @@ class StudyServer:
         self.token = token or secrets.token_urlsafe(18)
         self.registry = Registry(self.out)
         self.lateness = Lateness()
+        self.phases = Phases()
+        self.closed_worlds = 0
         self.connections: set[Connection] = set()
         self.warmup = warmup
         self.world_factory = TrialWorld
 
     def make_world(self, trial, path, metadata, seed) -> TrialWorld:
         return self.world_factory(trial, path, metadata, seed=seed)
+
+    def world_closed(self) -> None:
+        """A closed world's objects hold reference cycles: a full collection every
+        FULL_GC_EVERY closed worlds, or at once when no world is being played, frees
+        them (it pauses stepping for ~25 ms with 16 live worlds)."""
+        self.closed_worlds += 1
+        playing = sum(1 for c in self.connections if c.world is not None and not
+                      c.world.closed)
+        if self.closed_worlds >= FULL_GC_EVERY or playing == 0:
+            self.closed_worlds = 0
+            gc.collect()
 
     def warm_up(self) -> None:
         """Builds and steps the first trial's world once (numba's compiled kernels load,
@@ -493,10 +567,31 @@ def create_app(study: Study, out, token: str | None = None, warmup: bool = True)
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
+        # The recorders' writing threads hand the interpreter back within 1 ms, not 5,
+        # so that a step that falls due is not held up waiting for it.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.001))
         if server.warmup:
             await asyncio.to_thread(server.warm_up)
-        yield
-        await server.close_all()
+        # What is loaded now (the libraries, ~180k objects) lives as long as the server:
+        # out of the collector's sight, a full collection while worlds step takes ~25 ms
+        # (16 worlds) instead of ~160.
+        # And the collector's full collections (which scan every live world: ~6k objects
+        # each) run only when worlds have been closed (server.collect_garbage), not
+        # whenever survivors of young collections pile up.
+        gc.collect()
+        gc.freeze()
+        thresholds = gc.get_threshold()
+        gc.set_threshold(thresholds[0], thresholds[1], FULL_GC_NEVER)
+        gc.callbacks.append(server.lateness.gc_callback)
+        try:
+            yield
+        finally:
+            await server.close_all()
+            sys.setswitchinterval(switch)
+            gc.set_threshold(*thresholds)
+            with contextlib.suppress(ValueError):
+                gc.callbacks.remove(server.lateness.gc_callback)
 
     app = FastAPI(title=f"GoalCycle3D study: {study.name}", lifespan=lifespan,
                   docs_url=None, redoc_url=None, openapi_url=None)

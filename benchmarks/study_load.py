@@ -1,0 +1,204 @@
+"""Load on the study server: simulated participants over loopback WebSockets.
+
+    python benchmarks/study_load.py [--participants 16] [--seconds 30] [--task four_goals]
+        [--coplayer bot] [--json results.json]
+
+Starts the real server (`python -m goalcycle_suite.study serve`, uvicorn, on 127.0.0.1
+and a free port) with a generated study of one long trial, then connects
+`--participants` clients from this process (asyncio, the `websockets` client). Each
+says hello, starts its trial and changes its held keys a few times a second, as a
+person would, while reading every state. Once all are playing the server's lateness
+record is cleared (POST /api/experimenter/stats/reset), and after `--seconds` it is read
+(GET /api/experimenter/stats): the lateness of a step is when the server began it minus
+when it was due (its world's schedule at 30 steps per second). The clients also count
+the states they received. Then the clients leave, the server is stopped with SIGINT and
+every participant's recording is read back. Target: p99 lateness under 10 ms with 16
+participants. Everything is bounded: each wait has a timeout and the run ends by itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+TOKEN = "study-load-benchmark"
+KEY_SETS = [[], ["w"], ["w", "left"], ["w", "right"], ["left"], ["w", "space"], ["s"],
+            ["a"], ["d"], ["w", "up"]]
+TARGET_P99_MS = 10.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def http(url: str, method: str = "GET", timeout: float = 10.0) -> dict:
+    request = urllib.request.Request(url, method=method)
+    with urllib.request.urlopen(request, timeout=timeout) as response:
+        return json.loads(response.read())
+
+
+async def participant(base: str, ws_url: str, playing: asyncio.Event, stop: asyncio.Event,
+                      counts: dict, ready: list, seed: int) -> None:
+    import websockets
+    rng = random.Random(seed)
+    creds = await asyncio.to_thread(http, base + "/api/participants", "POST")
+    async with websockets.connect(ws_url, max_size=1 << 24) as ws:
+        await ws.send(json.dumps({"type": "hello", **creds}))
+        while json.loads(await asyncio.wait_for(ws.recv(), 60))["type"] != "trial":
+            pass
+        await ws.send(json.dumps({"type": "start"}))
+        ready.append(creds["participant"])
+        counts[creds["participant"]] = 0
+        next_keys = time.monotonic()
+        while not stop.is_set():
+            try:
+                message = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            except asyncio.TimeoutError:
+                counts["timeouts"] = counts.get("timeouts", 0) + 1
+                continue
+            if message["type"] == "state" and playing.is_set():
+                counts[creds["participant"]] += 1
+            elif message["type"] == "error":
+                counts["errors"] = counts.get("errors", 0) + 1
+            if time.monotonic() >= next_keys:  # a new key combination 2-5 times a second
+                next_keys = time.monotonic() + rng.uniform(0.2, 0.5)
+                await ws.send(json.dumps({"type": "keys", "keys": rng.choice(KEY_SETS)}))
+
+
+async def drive(base: str, ws_url: str, n: int, seconds: float) -> dict:
+    playing, stop = asyncio.Event(), asyncio.Event()
+    counts: dict = {}
+    ready: list = []
+    tasks = [asyncio.create_task(participant(base, ws_url, playing, stop, counts, ready, k))
+             for k in range(n)]
+    deadline = time.monotonic() + 120
+    while len(ready) < n:
+        if time.monotonic() > deadline or any(t.done() for t in tasks):
+            for t in tasks:
+                if t.done() and t.exception():
+                    raise t.exception()
+            raise RuntimeError(f"only {len(ready)} of {n} participants started")
+        await asyncio.sleep(0.1)
+    await asyncio.sleep(2.0)  # every world stepping
+    await asyncio.to_thread(http, f"{base}/api/experimenter/stats/reset?token={TOKEN}", "POST")
+    playing.set()
+    started = time.monotonic()
+    await asyncio.sleep(seconds)
+    stats = await asyncio.to_thread(http, f"{base}/api/experimenter/stats?token={TOKEN}")
+    elapsed = time.monotonic() - started
+    playing.clear()
+    stop.set()
+    await asyncio.wait(tasks, timeout=30)
+    states = [counts[p] for p in ready]
+    return {"stats": stats, "elapsed": elapsed, "states": states,
+            "errors": counts.get("errors", 0), "timeouts": counts.get("timeouts", 0)}
+
+
+def run(participants: int, seconds: float, task: str, coplayer: str, out: str,
+        nice: int | None = None) -> dict:
+    length = int((seconds + 60) * 30)  # the trial outlasts the measurement
+    study = Path(out) / "load.toml"
+    dropout = '\ndropout = "half"' if coplayer != "none" else ""
+    study.write_text(f'[study]\nname = "load"\n[[trials]]\nname = "long"\ntask = "{task}"\n'
+                     f'coplayer = "{coplayer}"{dropout}\nlength = {length}\n')
+    port = free_port()
+    base, ws_url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/ws"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "goalcycle_suite.study", "serve", os.fspath(study), "--port",
+         str(port), "--out", os.fspath(Path(out) / "out")]
+        + ([] if nice is None else ["--nice", str(nice)]), cwd=REPO,
+        env=dict(os.environ, GOALCYCLE_STUDY_TOKEN=TOKEN), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                http(base + "/api/study", timeout=2)
+                break
+            except OSError:
+                if time.monotonic() > deadline or process.poll() is not None:
+                    raise RuntimeError("the server did not start:\n" + (
+                        process.stdout.read() if process.poll() is not None else ""))
+                time.sleep(0.3)
+        cpu_before = _cpu_seconds(process.pid)
+        result = asyncio.run(drive(base, ws_url, participants, seconds))
+        result["server_cpu_seconds"] = _cpu_seconds(process.pid) - cpu_before
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=60)
+        result["server_exit"] = process.returncode
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    from goalcycle_suite.recording import read_trajectory
+    files = sorted((Path(out) / "out" / "load").glob("p*/*.mcap"))
+    steps = [read_trajectory(f).num_steps for f in files]  # closed cleanly: no truncation
+    result.update({"recordings": len(files), "recorded_steps": steps,
+                   "participants": participants, "seconds": seconds, "task": task,
+                   "coplayer": coplayer, "cpus": os.cpu_count(),
+                   "load_average": os.getloadavg()})
+    return result
+
+
+def _cpu_seconds(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--participants", type=int, default=16)
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--task", default="four_goals")
+    parser.add_argument("--coplayer", default="bot", choices=["none", "bot"])
+    parser.add_argument("--server-nice", type=int, default=None,
+                        help="the server's --nice (its scheduling priority)")
+    parser.add_argument("--json", default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="study_load_") as out:
+        result = run(args.participants, args.seconds, args.task, args.coplayer, out,
+                     args.server_nice)
+    result["server_nice"] = args.server_nice
+    lateness = result["stats"]["lateness"]
+    rate = [s / result["elapsed"] for s in result["states"]]
+    print(f"{args.participants} participants, {args.task} beside co-player "
+          f"{args.coplayer!r}, {result['elapsed']:.1f} s measured, "
+          f"{result['cpus']} CPUs, load average {result['load_average'][0]:.1f}, server "
+          f"nice {args.server_nice or 0}")
+    print(f"step lateness: p50 {lateness['p50_ms']:.2f} ms, p99 {lateness['p99_ms']:.2f} ms, "
+          f"max {lateness['max_ms']:.1f} ms over {lateness['samples']} steps "
+          f"({lateness['restarts']} schedule restarts); garbage collector: "
+          f"{lateness['gc_collections']} collections ({lateness['gc_full_collections']} "
+          f"full), longest {lateness['gc_max_ms']:.1f} ms")
+    print(f"states received per participant: {min(rate):.1f}-{max(rate):.1f} per second "
+          f"(30 due); server CPU {result['server_cpu_seconds'] / result['elapsed']:.2f} "
+          f"cores; errors {result['errors']}, receive timeouts {result['timeouts']}")
+    print(f"recordings: {result['recordings']} files read back, "
+          f"{min(result['recorded_steps'])}-{max(result['recorded_steps'])} steps; "
+          f"server exit code {result['server_exit']}")
+    ok = lateness["p99_ms"] < TARGET_P99_MS
+    print(f"target p99 < {TARGET_P99_MS:g} ms: {'met' if ok else 'NOT met'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
