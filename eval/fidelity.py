@@ -2,7 +2,7 @@
 (paper: "Analysis" -> Fidelity; appendix "Analysis in detail" -> Fidelity).
 
 Two-option test. Every GoalCycle3D game has two equally rewarding options, the cyclic
-order sigma and its reverse sigma^-1 (goalcycle_suite.tasks.game pays both). A trial is
+order sigma and its reverse sigma^-1 (goalcycle_suite.rules.game pays both). A trial is
 one episode in which the expert bot demonstrates one of them; trials come in pairs in the
 same world (same seed), the expert showing sigma in the first and sigma^-1 in the second,
 so neither option is favoured. The worlds are the game space's (flat, empty, 23 m; 4, 5
@@ -38,7 +38,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from goalcycle_suite import suite
-from goalcycle_suite.tasks import game
+from goalcycle_suite.rules import game
 
 from eval.common import PolicySpec, SectionResult, Settings
 from eval.episodes import EpisodeObserver, check_seed, run_episode

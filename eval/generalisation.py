@@ -14,7 +14,7 @@ about 1, one that follows and remembers about 2.
                 frequency), obstacles = (log density, pillar density); 5-goal games with
                 uniformly drawn crossings. Plus one slice per parameter, the others at
                 the middle of their in-distribution range.
-  game space    every feasible N-goal M-crossing game (goalcycle_suite.tasks.topology)
+  game space    every feasible N-goal M-crossing game (goalcycle_suite.rules.topology)
                 for N = 4, 5, 6 in a flat, empty 23 m world; worlds with M crossings are
                 found by searching held-out seeds (`seeds_with_crossings`).
   expert space  bot speed x probabilistic-dropout probability (the flips run for the
@@ -38,7 +38,7 @@ import numpy as np
 
 from goalcycle_suite import probes, seeds, suite
 from goalcycle_suite.arenas.layout import sample_layout
-from goalcycle_suite.tasks import topology
+from goalcycle_suite.rules import topology
 
 from eval import plotting
 from eval.common import PolicySpec, SectionResult, Settings

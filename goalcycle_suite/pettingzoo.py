@@ -27,7 +27,7 @@ Observations. Each agent's own, from its own viewpoint, with the keys, shapes an
   "prev_reward" () float32: its reward of the step that led here. "player_0"'s are the
   single-agent environment's observations.
 Rewards. Each agent's game reward of the step, by the same rules for every player
-  (`goalcycle_suite.tasks.game`: each player is scored on its own goal entries).
+  (`goalcycle_suite.rules.game`: each player is scored on its own goal entries).
 Dropout. The task's dropout scheme (`dropout`) hides and shows the co-players (players
   1..) together, as in the single-agent task: a hidden co-player is seen by no other
   player's LIDAR or AVATAR sensor and touches no player, but it stays an agent: it

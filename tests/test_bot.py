@@ -9,7 +9,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import PrivilegedActor
-from goalcycle_suite.tasks import game
+from goalcycle_suite.rules import game
 
 
 def bot_episode(task, seed, steps=1800, **kwargs):

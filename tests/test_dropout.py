@@ -5,7 +5,7 @@ import pytest
 
 from goalcycle_suite import suite
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks.dropout import DropoutSchedule
+from goalcycle_suite.rules.dropout import DropoutSchedule
 
 
 def states(scheme, n=50, p=0.0, seed=0):

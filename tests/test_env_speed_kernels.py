@@ -23,7 +23,7 @@ from goalcycle_suite.arenas.layout import sample_layout
 from goalcycle_suite.bots import planner
 from goalcycle_suite.snapshot import (PlayerSnapshot, Snapshot, make_player_snapshot,
                                       make_snapshot)
-from goalcycle_suite.tasks import geometry
+from goalcycle_suite.rules import geometry
 from goalcycle_suite.tasks.goalcycle import validate_action
 
 

@@ -13,7 +13,7 @@ import pytest
 from eval import fidelity
 from eval.common import PolicySpec, Settings
 from eval.fidelity import Cycle, Preference, completed_cycles, preference
-from goalcycle_suite.tasks import game
+from goalcycle_suite.rules import game
 
 SIGMA = (0, 1, 2, 3)
 ORDERS = game.rewarding_orders(SIGMA)  # ((0, 1, 2, 3), (0, 3, 2, 1))

@@ -1,4 +1,4 @@
-"""Tests for the cyclic-order reward rule in goalcycle_suite.tasks.game."""
+"""Tests for the cyclic-order reward rule in goalcycle_suite.rules.game."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from goalcycle_suite.tasks.game import (
+from goalcycle_suite.rules.game import (
     BOTH_DIRECTIONS,
     FORWARD_DIRECTION,
     REVERSE_DIRECTION,

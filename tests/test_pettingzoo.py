@@ -13,7 +13,7 @@ from pettingzoo.test import parallel_api_test  # the test extra installs petting
 from goalcycle_suite import suite
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.pettingzoo import parallel_env
-from goalcycle_suite.tasks import game
+from goalcycle_suite.rules import game
 
 
 def _random_actions(env, rng):

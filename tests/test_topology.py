@@ -1,4 +1,4 @@
-"""Tests for crossing counts and topology sampling in goalcycle_suite.tasks.topology."""
+"""Tests for crossing counts and topology sampling in goalcycle_suite.rules.topology."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from goalcycle_suite.tasks.game import reverse_order
-from goalcycle_suite.tasks.topology import (
+from goalcycle_suite.rules.game import reverse_order
+from goalcycle_suite.rules.topology import (
     crossings,
     crossings_of_orders,
     cycle_orders,

@@ -9,7 +9,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas import layout as layout_lib
 from goalcycle_suite.arenas.terrain import generate_terrain
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks import topology
+from goalcycle_suite.rules import topology
 
 COMPLEX = TaskParams(world_size=32.0, horizontal_obstacle_density=0.005,
                      vertical_obstacle_density=0.04, terrain_amplitude=2.0,

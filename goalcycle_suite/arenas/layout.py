@@ -14,7 +14,7 @@ import numpy as np
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.terrain import Terrain, generate_terrain
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks import game, topology
+from goalcycle_suite.rules import game, topology
 
 # Room kept free around an obstacle for a goal centre or a spawn point.
 _CLEARANCE = dims.AVATAR_RADIUS + 0.25

@@ -20,7 +20,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite.bots.planner import GoalPlanner
 from goalcycle_suite.coplayers import CoPlayer, steer_towards
 from goalcycle_suite.snapshot import Snapshot
-from goalcycle_suite.tasks import topology
+from goalcycle_suite.rules import topology
 
 _LOG_REACTION = dims.LOG_RADIUS + dims.AVATAR_RADIUS + 1.2  # metres from a log's axis
 _STUCK_WINDOW = 45       # steps (1.5 s) without progress counts as stuck

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from goalcycle_suite.tasks.game import Order, reverse_order, validate_order
+from goalcycle_suite.rules.game import Order, reverse_order, validate_order
 
 MIN_GOALS = 2
 # Enumerating every cycle costs (n-1)!/2 orders: 2520 for n = 8 is cheap,

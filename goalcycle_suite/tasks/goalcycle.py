@@ -23,7 +23,7 @@ from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.lidar import NUM_RAYS, Lidar
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.snapshot import Snapshot, make_player_snapshot, make_snapshot, read_only
-from goalcycle_suite.tasks import dropout, game, geometry
+from goalcycle_suite.rules import dropout, game, geometry
 
 _TAU = 2 * np.pi
 

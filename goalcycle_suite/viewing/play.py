@@ -126,7 +126,7 @@ class AgentCoPlayer(CoPlayer):
         self._action = np.zeros(5)
 
     def observation(self, snapshot, player) -> dict:
-        from goalcycle_suite.tasks import geometry
+        from goalcycle_suite.rules import geometry
         task, physics = self._env.task, self._env.physics
         lidar = task.cast_lidar(physics, player)
         others = [p.position for i, p in enumerate(snapshot.players) if i != player and p.visible]
