@@ -114,8 +114,10 @@ function scoreSprite() {
   canvas2d.width = 256; canvas2d.height = 64;
   const texture = new THREE.CanvasTexture(canvas2d);
   texture.colorSpace = THREE.SRGBColorSpace;
-  const sprite = new THREE.Sprite(new THREE.SpriteMaterial({ map: texture, depthTest: false }));
-  sprite.scale.set(1.6, 0.4, 1);
+  // A constant size on screen (sizeAttenuation off), so the score reads at any distance.
+  const sprite = new THREE.Sprite(new THREE.SpriteMaterial(
+    { map: texture, depthTest: false, sizeAttenuation: false }));
+  sprite.scale.set(0.24, 0.06, 1);
   sprite.renderOrder = 2;
   sprite.userData = { canvas2d, texture, text: null };
   return sprite;
