@@ -265,6 +265,7 @@ def test_a_dropped_connection_keeps_the_recording_and_reconnecting_goes_on(clien
         states = [m for m in seen if m["type"] == "state"]
         # half dropout: the bot is seen for the first half of the trial only
         assert states[0]["players"][1]["visible"] and not states[-1]["players"][1]["visible"]
+        assert "p" in states[0]["players"][1] and "p" not in states[-1]["players"][1]
     trajectory = read_trajectory(folder / "02_beside_bot.mcap")
     assert trajectory.num_players == 2 and trajectory.params.dropout == "half"
 

@@ -154,9 +154,14 @@ class TrialWorld:
         env = self._base
         snapshot = env.task.snapshot(env.physics)
         eye, yaw, pitch = self._eye()
+        # A dropped-out co-player's pose is not sent: the page could not show it, and a
+        # participant reading the page's messages should not learn it either.
         players = [{"p": [round(float(v), 4) for v in p.position], "yaw": round(float(p.yaw), 4),
                     "score": float(p.score), "visible": bool(p.visible),
-                    "crouched": bool(p.crouched)} for p in snapshot.players]
+                    "crouched": bool(p.crouched)}
+                   if p.visible or i == 0 else
+                   {"score": float(p.score), "visible": False, "crouched": False}
+                   for i, p in enumerate(snapshot.players)]
         left = max(self.length - self.steps, 0)
         return {"type": "state", "step": self.steps, "steps_left": left,
                 "time_left": round(left * dims.CONTROL_TIMESTEP, 2),

@@ -164,6 +164,7 @@ function showState(message, state) {
     if (!a) return;
     // The focal player is the camera; a dropped-out co-player is not seen.
     a.group.visible = i > 0 && p.visible;
+    if (!p.p) return;  // a dropped-out co-player's pose is not sent
     const r = p.crouched ? crouch : radius;
     a.group.position.set(p.p[0], p.p[1], p.p[2]);
     a.group.rotation.set(0, 0, p.yaw);
