@@ -78,5 +78,47 @@ def actor_factory(path: str, deterministic: bool = True):
     return make_actor
 
 
+class CheckpointActors:
+    """`make_actor(view)` for `goalcycle_suite.coplayers.ActorCoPlayer`: the checkpoint's
+    agent, loaded once per process (picklable: a worker process reloads it from `path`).
+    Deterministic actors act with the policy's mean; others sample, seeded by the
+    episode's `view.seed` (so the same world seed gives the same episode)."""
+
+    def __init__(self, path: str, deterministic: bool = True):
+        self.path = os.fspath(path)
+        self.deterministic = bool(deterministic)
+        self._make = actor_factory(self.path, self.deterministic)  # a bad path fails here
+
+    def __getstate__(self):
+        return {"path": self.path, "deterministic": self.deterministic}
+
+    def __setstate__(self, state):
+        self.path, self.deterministic = state["path"], state["deterministic"]
+        self._make = None
+
+    def __call__(self, view):
+        if self._make is None:
+            self._make = actor_factory(self.path, self.deterministic)
+        return self._make(view, seed=int(getattr(view, "seed", 0)))
+
+
+def expert_coplayer(path: str, deterministic: bool = True):
+    """A co-player driven by the agent of a checkpoint file or logdir, acting on that
+    player's own observations (`goalcycle_suite.coplayers.ActorCoPlayer`):
+
+        task_kwargs={"coplayer_controllers": [agent_mpo.expert_coplayer("runs/medal")]}
+
+    puts a trained agent wherever a co-player can go (training with
+    `run.py --expert-checkpoint`, CT, eval, the desktop window). One call per co-player
+    avatar. The suite never imports the agent: the controller comes from here.
+    """
+    from goalcycle_suite.coplayers import ActorCoPlayer
+    if not os.path.exists(os.fspath(path)):
+        raise ValueError(f"expert_coplayer: path={os.fspath(path)!r} does not exist; expected "
+                         "an agent checkpoint file (checkpoint_*.safetensors) or a training "
+                         "logdir")
+    return ActorCoPlayer(CheckpointActors(path, deterministic))
+
+
 __all__ = ["ABLATIONS", "PRESETS", "MPOConfig", "get_config", "load_actor", "load_params",
-           "actor_factory"]
+           "actor_factory", "expert_coplayer", "CheckpointActors"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import abc
 import math
 
+import dm_env
 import numpy as np
 
 from goalcycle_suite.snapshot import Snapshot
@@ -23,6 +24,11 @@ class CoPlayer(abc.ABC):
     """
 
     kinematic = False
+
+    def attach(self, task, physics, player: int) -> None:
+        """Called once per episode, before `initialize_episode`, with the task and physics
+        it plays in: a controller that acts on a player's own sensors (`ActorCoPlayer`)
+        keeps them; the others ignore it."""
 
     def initialize_episode(self, snapshot: Snapshot, player: int,
                            random_state: np.random.RandomState) -> None:
@@ -148,3 +154,83 @@ class PrivilegedActor:
 
     def update(self, wait: bool = False) -> None:
         pass
+
+
+class PlayerView:
+    """What an actor driving one co-player is built for (the `env` of `make_actor(env)`):
+    the task and physics it plays in, its player index, and its own observations.
+
+    `observation()` is the player's observation in the current state
+    (`GoalCycleTask.player_observation`: its own LIDAR, AVATAR sensor and reward);
+    `seed` is drawn from the episode's random state, for actors that sample.
+    """
+
+    def __init__(self, task, physics, player: int, seed: int):
+        self.task = task
+        self.physics = physics
+        self.player = int(player)
+        self.seed = int(seed)
+
+    def observation(self) -> dict[str, np.ndarray]:
+        return self.task.player_observation(self.physics, self.player)
+
+    def snapshot(self) -> Snapshot:
+        return self.task.snapshot(self.physics)
+
+
+class ActorCoPlayer(CoPlayer):
+    """Drives a co-player with any Acme-style actor (observe_first, select_action,
+    observe) acting on that player's own observations: its LIDAR from its own
+    viewpoint, its AVATAR sensor (the nearest other visible player) and its own reward,
+    with the keys and shapes of the environment's observation.
+
+        task_kwargs={"coplayer_controllers": [ActorCoPlayer(make_actor)]}
+
+    `make_actor(view)` is called once per episode with a `PlayerView` (its task,
+    physics, player and a seed drawn from the episode's random state) and returns the
+    episode's actor; an agent (`agent_mpo.expert_coplayer(path)` builds one from a
+    checkpoint) or any other actor can stand wherever a co-player can. Every step the
+    actor sees the state the focal player's observation shows: the first step
+    `observe_first(restart(obs))`, then `observe(previous action, transition(reward,
+    obs))`, then `select_action(obs)`. One instance drives one avatar.
+    """
+
+    def __init__(self, make_actor):
+        if not callable(make_actor):
+            raise ValueError(f"make_actor={make_actor!r} must be callable: "
+                             "make_actor(view) -> an actor")
+        self.make_actor = make_actor
+        self.actor = None
+        self.view: PlayerView | None = None
+        self._task = self._physics = None
+        self._player = None
+
+    def attach(self, task, physics, player: int) -> None:
+        self._task, self._physics, self._player = task, physics, int(player)
+
+    def initialize_episode(self, snapshot, player, random_state) -> None:
+        if self._task is None:
+            raise RuntimeError(f"{type(self).__name__}: no task attached (the task calls "
+                               "attach(task, physics, player) before each episode)")
+        seed = int(random_state.randint(2**31 - 1))
+        self.view = PlayerView(self._task, self._physics, player, seed)
+        self.actor = self.make_actor(self.view)
+        self._first = True
+        self._action = np.zeros(5)
+
+    def observation(self, snapshot=None, player=None) -> dict[str, np.ndarray]:
+        """This co-player's observation in the current state."""
+        return self._task.player_observation(self._physics, self._player)
+
+    def act(self, snapshot, player) -> np.ndarray:
+        if self.actor is None:
+            raise RuntimeError(f"{type(self).__name__}.act before initialize_episode")
+        observation = self._task.player_observation(self._physics, player)
+        if self._first:
+            self._first = False
+            self.actor.observe_first(dm_env.restart(observation))
+        else:
+            self.actor.observe(self._action, dm_env.transition(
+                float(observation["prev_reward"]), observation))
+        self._action = np.asarray(self.actor.select_action(observation), dtype=np.float64)
+        return self._action

@@ -237,17 +237,10 @@ class GoalCycleParallelEnv(ParallelEnv):
 
     def _observations(self, timestep: dm_env.TimeStep) -> dict[str, dict[str, np.ndarray]]:
         task, physics = self._env.task, self._env.physics
-        rewards = task.player_rewards
         observations = {}
         for agent, player in zip(self.possible_agents, self._players):
-            if player == 0:
-                observations[agent] = dict(timestep.observation)
-                continue
-            avatar, seen = task.avatar_sensor(physics, player)
-            observations[agent] = {
-                "lidar": task.cast_lidar(physics, player), "avatar": avatar,
-                "avatar_visible": np.asarray(seen, dtype=np.float32),
-                "prev_reward": np.asarray(rewards[player], dtype=np.float32)}
+            observations[agent] = (dict(timestep.observation) if player == 0
+                                   else task.player_observation(physics, player))
         return observations
 
     def _infos(self) -> dict[str, dict[str, Any]]:

@@ -267,6 +267,7 @@ class GoalCycleTask(composer.Task):
         self._update_avatar_sensor(data)
         snapshot = self.snapshot(physics)
         for i, controller in enumerate(self._coplayers, start=1):
+            controller.attach(self, physics, i)
             controller.initialize_episode(snapshot, i, random_state)
         self._kinematic = [i for i, c in enumerate(self._coplayers, start=1) if c.kinematic]
         if self._kinematic:
@@ -397,6 +398,18 @@ class GoalCycleTask(composer.Task):
             geometry.nearest_egocentric_in(physics.data.ptr.qpos, self._xyz_adr[rows],
                                            int(self._yaw_adr[player]), out)
         return out, len(rows) > 1
+
+    def player_observation(self, physics, player: int) -> dict[str, np.ndarray]:
+        """Player `player`'s observation in the current state, with the keys, shapes and
+        dtypes of the environment's: "lidar" (14, 14, 9) float32 from its own viewpoint,
+        "avatar" (3,) float32 and "avatar_visible" () float32 (its AVATAR sensor) and
+        "prev_reward" () float32 (its reward of the step that led here, 0 after a reset).
+        Player 0's is the environment's observation; co-players driven by actors
+        (`coplayers.ActorCoPlayer`), PettingZoo agents and viewers all read this one."""
+        avatar, seen = self.avatar_sensor(physics, player)
+        return {"lidar": self.cast_lidar(physics, player), "avatar": avatar,
+                "avatar_visible": np.asarray(seen, dtype=np.float32),
+                "prev_reward": np.asarray(self._player_rewards[player], dtype=np.float32)}
 
     def _observe_lidar(self, physics):
         data = physics.data.ptr

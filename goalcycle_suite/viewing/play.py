@@ -33,11 +33,10 @@ import tempfile
 import time
 from typing import Iterable, Protocol, Sequence
 
-import dm_env
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
-from goalcycle_suite.coplayers import CoPlayer
+from goalcycle_suite.coplayers import ActorCoPlayer
 from goalcycle_suite.wrappers import EnvironmentWrapper
 
 # action index -> (keys for +1, keys for -1)
@@ -105,52 +104,20 @@ class ScriptedKeys:
         return self._spent
 
 
-class AgentCoPlayer(CoPlayer):
-    """Drives a co-player avatar with an Acme-style actor (a trained agent) from its own
-    observations: its LIDAR, its AVATAR sensor (nearest other player) and its reward.
+class AgentCoPlayer(ActorCoPlayer):
+    """Drives a co-player avatar with one Acme-style actor instance (a trained agent)
+    from its own observations: its LIDAR, its AVATAR sensor (nearest other player) and
+    its reward (`coplayers.ActorCoPlayer` with the same actor every episode).
 
-    Call `bind(env)` once the environment holding it is built.
+    `bind(env)` is kept for callers that have it; the task attaches itself.
     """
 
     def __init__(self, actor):
+        super().__init__(lambda view: actor)
         self.actor = actor
-        self._env = None
 
     def bind(self, env) -> "AgentCoPlayer":
-        self._env = env
         return self
-
-    def initialize_episode(self, snapshot, player, random_state) -> None:
-        self._first = True
-        self._score = 0.0
-        self._action = np.zeros(5)
-
-    def observation(self, snapshot, player) -> dict:
-        from goalcycle_suite.rules import geometry
-        task, physics = self._env.task, self._env.physics
-        lidar = task.cast_lidar(physics, player)
-        others = [p.position for i, p in enumerate(snapshot.players) if i != player and p.visible]
-        avatar = np.zeros(3, dtype=np.float32)
-        if others:
-            positions = np.array([snapshot.players[player].position, *others], dtype=float)
-            geometry.nearest_egocentric(positions, float(snapshot.players[player].yaw), avatar)
-        score = snapshot.players[player].score
-        reward, self._score = score - self._score, score
-        return {"lidar": lidar, "avatar": avatar, "avatar_visible": np.float32(bool(others)),
-                "prev_reward": np.float32(reward)}
-
-    def act(self, snapshot, player) -> np.ndarray:
-        if self._env is None:
-            raise RuntimeError("AgentCoPlayer.bind(env) was not called")
-        observation = self.observation(snapshot, player)
-        if self._first:
-            self._first = False
-            self.actor.observe_first(dm_env.restart(observation))
-        else:
-            self.actor.observe(self._action,
-                               dm_env.transition(float(observation["prev_reward"]), observation))
-        self._action = np.asarray(self.actor.select_action(observation), dtype=np.float64)
-        return self._action
 
 
 class GlfwWindow:
