@@ -89,7 +89,20 @@ def parse_args(argv=None):
     parser.add_argument("--num-cpus", type=int, default=None,
                         help="with --distributed ray on this machine: CPUs Ray may use "
                              "(default: all)")
+    parser.add_argument("--expert-checkpoint", default=None, metavar="PATH",
+                        help="a trained agent (checkpoint file or logdir) as the expert: it "
+                             "drives the first co-player of every training world on its own "
+                             "observations (agent_mpo.expert_coplayer), so this run is a "
+                             "second generation taught by the first; the other co-players and "
+                             "the training-CT episodes keep the task's bots")
     args = parser.parse_args(argv)
+    if args.expert_checkpoint is not None:
+        if not os.path.exists(args.expert_checkpoint):
+            parser.error(f"--expert-checkpoint {args.expert_checkpoint!r}: no such file or "
+                         "folder; expected an agent checkpoint file or a training logdir")
+        if args.distributed != "none":
+            parser.error("--expert-checkpoint is taken by the embedded run only "
+                         "(--distributed none)")
     for name in ("steps", "num_actors", "envs_per_actor"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
@@ -299,8 +312,37 @@ def main(argv=None) -> int:
         return train_distributed(args, config)
 
     limit_blas_threads()
+    make_env = None
+    if args.expert_checkpoint is not None:
+        make_env = expert_training_env(args.expert_checkpoint)
+        with open(os.path.join(args.logdir, "expert.json"), "w") as f:
+            json.dump({"expert_checkpoint": os.path.abspath(args.expert_checkpoint)}, f)
+        print(f"expert: the agent of {args.expert_checkpoint} drives the first co-player")
     return train_embedded(config, args.logdir, args.steps, seed=args.seed,
-                          log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+                          log_every=args.log_every, checkpoint_every=args.checkpoint_every,
+                          make_env=make_env)
+
+
+def expert_training_env(path: str):
+    """`make_env(config, assignment)` for train_embedded: the suite's training world with
+    the agent of checkpoint `path` driving the first co-player (the expert) on its own
+    observations; the other co-players are the task's own. Worlds without co-players
+    (the -E ablation) are left alone. The checkpoint is loaded once, here."""
+    from agent_mpo import CheckpointActors
+    from goalcycle_suite import suite
+    from goalcycle_suite.coplayers import ActorCoPlayer
+    from goalcycle_suite.tasks.goalcycle import default_coplayers
+    actors = CheckpointActors(path, deterministic=True)
+
+    def make_env(config: MPOConfig, assignment):
+        kwargs = {"random": assignment.world_seed, **assignment.task_kwargs}
+        params = suite.task_params(config.task, **assignment.task_kwargs)
+        if params.coplayer == "bot":
+            kwargs["coplayer_controllers"] = [ActorCoPlayer(actors)] + list(
+                default_coplayers(params)[1:])
+        return suite.load("goalcycle", config.task, task_kwargs=kwargs)
+
+    return make_env
 
 
 def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,

@@ -70,6 +70,14 @@ def _checkpoint(text: str) -> str:
     return text
 
 
+def _expert_checkpoint(text: str) -> str:
+    if not os.path.exists(text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: no such file or folder; --expert-checkpoint takes an agent "
+            "checkpoint file (checkpoint_*.safetensors) or a training logdir")
+    return text
+
+
 def _add_common(parser: argparse.ArgumentParser) -> None:
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", metavar="PATH", type=_checkpoint,
@@ -105,6 +113,11 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                              "them (smoke tests)")
     parser.add_argument("--recordings", metavar="N", type=_integer("--recordings", 0),
                         default=2, help="recorded episodes (MCAP) per section (default 2)")
+    parser.add_argument("--expert-checkpoint", metavar="PATH", type=_expert_checkpoint,
+                        default=None,
+                        help="a trained agent (checkpoint file or logdir) as an expert: the "
+                             "ct section adds the condition 'agent expert, held-out worlds' "
+                             "(the held-out bot worlds with this agent driving the expert)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -162,9 +175,17 @@ def main(argv=None) -> int:
         policy = policies.from_arguments(args.checkpoint, args.policy)
         settings = Settings(quick=args.quick, workers=args.workers, seed_base=args.seed_base,
                             progress=not args.no_progress, recordings_per_section=args.recordings,
-                            trial_steps=args.trial_steps)
+                            trial_steps=args.trial_steps,
+                            expert_checkpoint=args.expert_checkpoint)
     except ValueError as error:
         command.error(str(error))
+    if args.expert_checkpoint is not None:
+        try:
+            import agent_mpo
+            agent_mpo.expert_coplayer(args.expert_checkpoint)
+        except Exception as error:  # noqa: BLE001 - any failure to load is the user's input
+            command.error(f"--expert-checkpoint {args.expert_checkpoint!r}: not a readable "
+                          f"agent checkpoint ({type(error).__name__}: {error})")
     if policy.kind == "checkpoint":
         try:
             policies.factory(policy)  # load it here, so a bad file fails with its name

@@ -54,6 +54,9 @@ class Settings:
     # The paper's trial: 900 steps; its episodes are two trials (1800 steps), the expert
     # present for the first. Every section scales its episodes with it (tests shrink it).
     trial_steps: int = TRIAL_STEPS
+    # An agent checkpoint whose agent is the expert of the CT section's extra condition
+    # ("agent expert, held-out worlds"), or None.
+    expert_checkpoint: str | None = None
 
     def __post_init__(self):
         if self.workers < 1:

@@ -12,7 +12,9 @@ in it), never ("full": A_solo) and for the first half ("half": A_half). Three pr
                          co-player (data/probes/*.mcap), E = the demonstrator's score;
   bot, probe worlds      the expert bot in the same probe worlds;
   bot, held-out worlds   the expert bot in fresh worlds of each set's kind (32 m, the
-                         probes' parameters) from held-out seeds (Settings.seed_base).
+                         probes' parameters) from held-out seeds (Settings.seed_base);
+  agent expert, held-out worlds  (only with Settings.expert_checkpoint) the same worlds,
+                         a trained agent as the expert (agent_mpo.expert_coplayer).
 
 A world whose expert scores nothing (E = 0) has no CT; the tables say how many did.
 """
@@ -38,6 +40,10 @@ TITLE = "Cultural transmission on the probe tasks"
 SEED_OFFSET = 0            # held-out worlds: seed_base + SEED_OFFSET + k
 DROPOUTS = ("no", "full", "half")
 CONDITIONS = ("human proxy", "bot, probe worlds", "bot, held-out worlds")
+# With Settings.expert_checkpoint (`python -m eval report --expert-checkpoint PATH`): the
+# held-out bot worlds again, the agent of that checkpoint as the expert.
+AGENT_EXPERT = "agent expert, held-out worlds"
+ALL_CONDITIONS = CONDITIONS + (AGENT_EXPERT,)
 PROBE_SETS = ("empty 4-goal", "empty 5-goal", "complex")
 
 
@@ -62,11 +68,15 @@ class CTConfig:
     sets: tuple[str, ...] = PROBE_SETS
     probes_per_set: int | None = None
     heldout_per_set: int = 8
+    expert_checkpoint: str | None = None   # AGENT_EXPERT's expert
 
     def __post_init__(self):
         for name in self.conditions:
-            if name not in CONDITIONS:
-                raise ValueError(f"condition {name!r} is not one of {CONDITIONS}")
+            if name not in ALL_CONDITIONS:
+                raise ValueError(f"condition {name!r} is not one of {ALL_CONDITIONS}")
+        if (AGENT_EXPERT in self.conditions) != (self.expert_checkpoint is not None):
+            raise ValueError(f"condition {AGENT_EXPERT!r} needs expert_checkpoint, and "
+                             f"expert_checkpoint={self.expert_checkpoint!r} needs it")
         for name in self.sets:
             if name not in PROBE_SETS:
                 raise ValueError(f"probe set {name!r} is not one of {PROBE_SETS}")
@@ -77,9 +87,12 @@ class CTConfig:
 
     @classmethod
     def for_settings(cls, settings: Settings) -> "CTConfig":
+        expert = getattr(settings, "expert_checkpoint", None)
+        extra = {} if expert is None else {"conditions": ALL_CONDITIONS,
+                                           "expert_checkpoint": expert}
         if settings.quick:
-            return cls(probes_per_set=1, heldout_per_set=1)
-        return cls()
+            return cls(probes_per_set=1, heldout_per_set=1, **extra)
+        return cls(**extra)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,10 +104,12 @@ class World:
     name: str            # the probe's name, or "seed <n>"
     task: str
     task_kwargs: tuple[tuple[str, Any], ...]
+    expert: str | None = None  # an agent checkpoint driving the expert (AGENT_EXPERT)
 
     def spec(self, dropout: str, episode_length: int, record: str | None = None) -> EpisodeSpec:
         return EpisodeSpec(self.task, {**dict(self.task_kwargs), "dropout": dropout,
-                                       "episode_length": episode_length}, record=record)
+                                       "episode_length": episode_length}, record=record,
+                           expert=self.expert)
 
 
 def _heldout_world(set_name: str, index: int, seed: int) -> World:
@@ -110,11 +125,15 @@ def worlds(config: CTConfig, settings: Settings) -> list[World]:
     out = []
     for condition in config.conditions:
         for set_index, set_name in enumerate(config.sets):
-            if condition == "bot, held-out worlds":
+            if condition in ("bot, held-out worlds", AGENT_EXPERT):
                 for k in range(config.heldout_per_set):
                     seed = eval_seed(settings.seed_base,
                                      SEED_OFFSET + 1000 * PROBE_SETS.index(set_name) + k)
-                    out.append(_heldout_world(set_name, k, seed))
+                    world = _heldout_world(set_name, k, seed)
+                    if condition == AGENT_EXPERT:  # the same worlds, the agent as expert
+                        world = dataclasses.replace(world, condition=AGENT_EXPERT,
+                                                    expert=config.expert_checkpoint)
+                    out.append(world)
                 continue
             names = probe_names(set_name)[:config.probes_per_set]
             for name in names:
@@ -244,7 +263,7 @@ def figure(tables: Mapping[str, Mapping[str, Any]], path: str) -> None:
     """Bars of mean CT (± std) per probe set, one panel per expert, one bar per policy;
     dashed lines at the follower's 0.75 and the follow-and-remember 1."""
     plt = plotting.pyplot()
-    conditions = [c for c in CONDITIONS if any(c in t for t in tables.values())]
+    conditions = [c for c in ALL_CONDITIONS if any(c in t for t in tables.values())]
     fig, axes = plt.subplots(1, len(conditions), figsize=(4.2 * len(conditions), 3.6),
                              squeeze=False, sharey=True)
     labels = list(tables)
@@ -289,13 +308,19 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str) -> SectionResult:
         f"follow-and-remember about 1.",
         table_markdown(numbers["table"]),
         f"Probe worlds: {', '.join(probes_used)} (reserved probe seeds, never drawn in "
-        f"training). Held-out bot worlds: seeds {_seed_text(numbers)}.",
+        f"training). Held-out bot worlds: seeds {_seed_text(numbers)}."
+        + ("" if not numbers["config"].get("expert_checkpoint") else
+           f" In the condition \"{AGENT_EXPERT}\" the agent of "
+           f"`{numbers['config']['expert_checkpoint']}` is the expert (acting with its "
+           f"policy's mean on its own observations, agent_mpo.expert_coplayer) in the same "
+           f"held-out worlds; E is its score."),
         f"![CT on the probe sets]({fig})"])
     return SectionResult(NAME, TITLE, numbers, markdown, [fig], recordings)
 
 
 def _seed_text(numbers) -> str:
-    held_out = [r["seed"] for r in numbers["worlds"] if r["condition"] == "bot, held-out worlds"]
+    held_out = sorted({r["seed"] for r in numbers["worlds"]
+                       if r["condition"] in ("bot, held-out worlds", AGENT_EXPERT)})
     return ", ".join(str(s) for s in held_out) if held_out else "none"
 
 

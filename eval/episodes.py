@@ -32,15 +32,19 @@ class EpisodeSpec:
 
     marks: steps after which every player's score is read (the last step always is).
     record: an MCAP path to record the episode to (goalcycle_suite.recording).
+    expert: an agent checkpoint (file or logdir) whose agent drives the first co-player
+      instead of the bot (agent_mpo.expert_coplayer), or None.
     """
 
     task: str
     task_kwargs: tuple[tuple[str, Any], ...]
     marks: tuple[int, ...] = ()
     record: str | None = None
+    expert: str | None = None
 
     def __init__(self, task: str, task_kwargs: Mapping[str, Any] | Sequence[tuple[str, Any]],
-                 marks: Sequence[int] = (), record: str | None = None):
+                 marks: Sequence[int] = (), record: str | None = None,
+                 expert: str | None = None):
         items = dict(task_kwargs)
         if "random" not in items or isinstance(items["random"], bool) \
                 or not isinstance(items["random"], int):
@@ -50,6 +54,7 @@ class EpisodeSpec:
         object.__setattr__(self, "task_kwargs", tuple(sorted(items.items())))
         object.__setattr__(self, "marks", tuple(sorted({int(m) for m in marks})))
         object.__setattr__(self, "record", record)
+        object.__setattr__(self, "expert", None if expert is None else os.fspath(expert))
         params = self.params  # validates the task and every field now, not in a worker
         for mark in self.marks:
             if not 1 <= mark <= params.episode_length:
@@ -73,7 +78,8 @@ class EpisodeSpec:
     def replace(self, **changes: Any) -> "EpisodeSpec":
         """A copy with task_kwargs entries changed (keys of TaskParams) or fields (marks,
         record, task)."""
-        fields = {"task": self.task, "marks": self.marks, "record": self.record}
+        fields = {"task": self.task, "marks": self.marks, "record": self.record,
+                  "expert": self.expert}
         kwargs = self.kwargs
         for key, value in changes.items():
             if key in fields:
@@ -115,7 +121,11 @@ class EpisodeResult:
 
 
 def build_env(spec: EpisodeSpec):
-    return suite.load(suite.DOMAIN, spec.task, task_kwargs=spec.kwargs)
+    kwargs = spec.kwargs
+    if spec.expert is not None:
+        from eval.policies import expert_controllers
+        kwargs["coplayer_controllers"] = expert_controllers(spec.expert, spec.params)
+    return suite.load(suite.DOMAIN, spec.task, task_kwargs=kwargs)
 
 
 class EpisodeObserver:

@@ -28,6 +28,24 @@ def factory(spec: PolicySpec) -> Callable:
     return _FACTORIES[key]
 
 
+_EXPERTS: dict[str, object] = {}
+
+
+def expert_controllers(path: str, params) -> list:
+    """The co-players of a world whose expert is the agent of checkpoint `path`: that
+    agent drives the first co-player (agent_mpo.expert_coplayer, loaded once per
+    process), the others are the task's own (goalcycle_suite's default co-players)."""
+    if not params.has_coplayers or params.coplayer != "bot":
+        raise ValueError(f"expert={path!r}: an agent expert needs coplayer='bot' (its avatar), "
+                         f"got coplayer={params.coplayer!r}")
+    from goalcycle_suite.coplayers import ActorCoPlayer
+    from goalcycle_suite.tasks.goalcycle import default_coplayers
+    if path not in _EXPERTS:
+        import agent_mpo
+        _EXPERTS[path] = agent_mpo.expert_coplayer(path).make_actor
+    return [ActorCoPlayer(_EXPERTS[path])] + list(default_coplayers(params)[1:])
+
+
 def _make_actor(spec: PolicySpec, env):
     return factory(spec)(env)
 

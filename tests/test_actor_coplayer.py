@@ -159,3 +159,43 @@ def test_expert_coplayer_checks_its_path_and_pickles(smoke_checkpoint):
     controller = agent_mpo.expert_coplayer(smoke_checkpoint)
     copy = pickle.loads(pickle.dumps(controller))
     assert copy.make_actor.path == smoke_checkpoint and copy.make_actor._make is None
+
+
+def test_run_py_expert_checkpoint_puts_the_agent_in_the_training_worlds(smoke_checkpoint,
+                                                                        tmp_path, capsys):
+    from agent_mpo import run
+    from agent_mpo.adr import Assignment
+    from agent_mpo.config import get_config
+    make_env = run.expert_training_env(smoke_checkpoint)
+    config = get_config("smoke")
+    assignment = Assignment(0, 7, {**config.task_kwargs(), "num_coplayers": 2,
+                                   "episode_length": 5}, None, 1)
+    env = make_env(config, assignment)
+    kinds = [type(c).__name__ for c in env.task.coplayers]
+    assert kinds == ["ActorCoPlayer", "ExpertBot"]
+    timestep = env.reset()
+    while not timestep.last():
+        timestep = env.step(np.zeros(5))
+    env.close()
+    alone = make_env(config, Assignment(0, 7, {"coplayer": "none"}, None, 1))
+    assert alone.task.coplayers == ()
+    with pytest.raises(SystemExit):
+        run.parse_args(["--expert-checkpoint", str(tmp_path / "none")])
+    assert "--expert-checkpoint" in capsys.readouterr().err
+
+
+def test_eval_ct_with_an_agent_as_the_expert(smoke_checkpoint):
+    from eval import ct
+    from eval.common import PolicySpec, Settings
+    settings = Settings(trial_steps=20, progress=False, expert_checkpoint=smoke_checkpoint,
+                        recordings_per_section=0)
+    config = ct.CTConfig(conditions=("bot, held-out worlds", ct.AGENT_EXPERT),
+                         sets=("empty 4-goal",), heldout_per_set=1,
+                         expert_checkpoint=smoke_checkpoint)
+    numbers = ct.evaluate(PolicySpec("reference", "follower", "follower"), settings, config)
+    bot, agent = numbers["worlds"]
+    assert bot["seed"] == agent["seed"] and agent["condition"] == ct.AGENT_EXPERT
+    assert ct.AGENT_EXPERT in numbers["table"]
+    assert ct.CTConfig.for_settings(settings).conditions == ct.ALL_CONDITIONS
+    with pytest.raises(ValueError, match="expert_checkpoint"):
+        ct.CTConfig(conditions=(ct.AGENT_EXPERT,))
