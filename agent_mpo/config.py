@@ -214,11 +214,14 @@ PRESETS: dict[str, MPOConfig] = {
     # signal: decisions every 4 steps (7.5 per second, so that one action moves the return),
     # MO-MPO action penalisation (no saturated means), bootstrapping at the time limit,
     # and the E-step's KL bound at MPO's usual 0.1 (the paper's 0.02 left the weights of
-    # 16 samples at an effective sample size of 96%: the policy hardly moved).
+    # 16 samples at an effective sample size of 96%: the policy hardly moved). 16 worlds
+    # act together (batched decisions): 1.24x the environment steps/s of one world, 1.40x
+    # per CPU-second (benchmarks/distributed_speed.py --workers 0 --envs 1 4 16).
     "cpu": MPOConfig(preset="cpu", core_size=256, head_size=256, num_samples=16, batch_size=8,
                      unroll_length=40, burn_in=20, replay_capacity=4000, min_replay_size=16,
                      samples_per_insert=12.0, param_sync_period=10, action_repeat=4,
-                     action_penalty_epsilon=1e-3, bootstrap_time_limit=True, epsilon=0.1),
+                     action_penalty_epsilon=1e-3, bootstrap_time_limit=True, epsilon=0.1,
+                     envs_per_actor=16),
     "smoke": MPOConfig(preset="smoke", conv_channels=4, torso_sizes=(16, 16, 16), core_size=16,
                        head_size=16, attention_sizes=(8, 8), num_samples=4, batch_size=2,
                        unroll_length=8, replay_capacity=64, min_replay_size=2,

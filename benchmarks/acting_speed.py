@@ -5,8 +5,9 @@
 Times agent_mpo.actor.ActorGroup.select_actions (the NumPy torso and policy step, one
 batched matrix-matrix product per layer) on random observations with freshly initialised
 networks, every world deciding at every call (action_repeat 1), with one BLAS thread as
-in training. Prints a Markdown table of medians over the repeats: microseconds per
-decision and the speed-up per decision over B = 1, all measured in this one run.
+in training, timed in the thread's CPU time. Prints a Markdown table of medians over the
+repeats: CPU microseconds per decision and the speed-up per decision over B = 1, all
+measured in this one run.
 """
 
 from __future__ import annotations
@@ -21,10 +22,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def decisions_per_second(group, observations, calls: int) -> float:
-    start = time.perf_counter()
+    start = time.thread_time()  # this thread's CPU time: a busy machine does not inflate it
     for _ in range(calls):
         group.select_actions(observations)
-    return calls * len(observations) / (time.perf_counter() - start)
+    return calls * len(observations) / (time.thread_time() - start)
 
 
 def main(argv=None) -> int:
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
                                                      max(1, args.decisions // b)))
     base = statistics.median(rates[args.worlds[0]])
     print(f"preset {args.preset}, one BLAS thread, medians of {args.repeats} repeats\n")
-    print(f"| worlds deciding together (B) | us per decision | decisions/s "
+    print(f"| worlds deciding together (B) | CPU us per decision | decisions per CPU-second "
           f"| vs B={args.worlds[0]} |")
     print("|---|---|---|---|")
     for b in args.worlds:

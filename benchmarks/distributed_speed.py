@@ -119,7 +119,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2],
-                        help="Ray environment workers (K) to measure beside the embedded mode")
+                        help="Ray environment workers (K) to measure beside the embedded mode "
+                             "(0: the embedded mode only)")
     parser.add_argument("--seconds", type=float, default=75.0,
                         help="measured wall-clock seconds per run, after warm-up")
     parser.add_argument("--envs", type=int, nargs="+", default=[1],
@@ -129,10 +130,11 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--warmup-timeout", type=float, default=400.0)
     args = parser.parse_args(argv)
-    if args.seconds <= 0 or args.repeats < 1 or min(args.workers) < 1 or min(args.envs) < 1:
+    if args.seconds <= 0 or args.repeats < 1 or min(args.workers) < 0 or min(args.envs) < 1:
         parser.error(f"--seconds={args.seconds} must be > 0, --repeats={args.repeats} >= 1, "
-                     f"--workers={args.workers} and --envs={args.envs} each >= 1")
-    configs = [(workers, envs) for envs in args.envs for workers in [None] + list(args.workers)]
+                     f"--workers={args.workers} each >= 0 and --envs={args.envs} each >= 1")
+    ray_workers = [k for k in args.workers if k > 0]
+    configs = [(workers, envs) for envs in args.envs for workers in [None] + ray_workers]
     results: dict = {c: [] for c in configs}
     cache = tempfile.mkdtemp(prefix="gc_bench_jax_cache_")
     load_before = os.getloadavg()
