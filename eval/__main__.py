@@ -86,7 +86,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     who.add_argument("--policy", choices=REFERENCE_POLICIES,
                      help="a reference policy instead of an agent: random, oracle (solo, knows "
                           "the order), follower (follows, no memory), remember "
-                          "(follow-and-remember)")
+                          "(follow-and-remember), path (follows, then replays the places the expert "
+                          "went to: eval relocation's path-replaying reference)")
     parser.add_argument("--out", metavar="DIR", required=True,
                         help="output folder: report.md, report.html, report.json, figures/, "
                              "recordings/ (created; files in it are overwritten)")

@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 from goalcycle_suite import seeds
 
-REFERENCE_POLICIES = ("random", "oracle", "follower", "remember")
+REFERENCE_POLICIES = ("random", "oracle", "follower", "remember", "path")
 
 # The paper's trial length: the expert is present for the first 900 steps of an episode.
 TRIAL_STEPS = 900

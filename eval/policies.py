@@ -20,8 +20,8 @@ def factory(spec: PolicySpec) -> Callable:
     key = (spec.kind, spec.source)
     if key not in _FACTORIES:
         if spec.kind == "reference":
-            from goalcycle_suite.bots.baselines import BASELINES
-            _FACTORIES[key] = BASELINES[spec.source]
+            from goalcycle_suite.bots.baselines import ANALYSIS_BASELINES, BASELINES
+            _FACTORIES[key] = {**BASELINES, **ANALYSIS_BASELINES}[spec.source]
         else:
             import agent_mpo
             _FACTORIES[key] = agent_mpo.actor_factory(spec.source, deterministic=True)
@@ -59,13 +59,12 @@ def from_arguments(checkpoint: str | None, policy: str | None) -> PolicySpec:
     """The spec for the CLI's `--checkpoint PATH` or `--policy NAME` (exactly one)."""
     if (checkpoint is None) == (policy is None):
         raise ValueError("give exactly one of --checkpoint PATH or --policy "
-                         "random|oracle|follower|remember")
+                         "random|oracle|follower|remember|path")
     if checkpoint is not None:
         import os
         if not os.path.exists(checkpoint):
             raise ValueError(f"--checkpoint {checkpoint!r}: no such file or folder")
         label = os.path.basename(os.path.normpath(checkpoint))
         return PolicySpec("checkpoint", checkpoint, label)
-    return PolicySpec("reference", policy, {"random": "random", "oracle": "solo oracle",
-                                            "follower": "follower",
-                                            "remember": "follow-and-remember"}.get(policy, policy))
+    from eval.report import REFERENCE_LABELS
+    return PolicySpec("reference", policy, REFERENCE_LABELS.get(policy, policy))

@@ -42,7 +42,7 @@ from eval.common import REFERENCE_POLICIES, PolicySpec, SectionResult, Settings
 SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural")
 SECTION_MODULES = {name: f"eval.{name}" for name in SECTIONS}
 REFERENCE_LABELS = {"random": "random", "oracle": "solo oracle", "follower": "follower",
-                    "remember": "follow-and-remember"}
+                    "remember": "follow-and-remember", "path": "path replayer"}
 
 
 def load_section(name: str):

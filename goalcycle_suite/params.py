@@ -12,6 +12,10 @@ from typing import Any, Mapping
 
 COPLAYERS = ("bot", "none", "replay")
 DROPOUT_SCHEMES = ("no", "full", "half", "probabilistic")
+# Goal relocation after the expert drops out (path or order?): "none"; "new_positions":
+# every goal (its colour, its place in the order) moves to a fresh position;
+# "permuted_colours": the same positions, the goals (colours) permuted among them.
+RELOCATIONS = ("none", "new_positions", "permuted_colours")
 
 # Closed ranges of the numeric fields: (low, high). The paper's appendix bounds (public:
 # the ADR curriculum reads them).
@@ -58,6 +62,15 @@ class TaskParams:
         generalisation and neural-probe analyses set it.
       replay_path: the MCAP recording a "replay" co-player plays back (the world is
         rebuilt from it); replay_player: which recorded player it replays.
+      relocation: "none" (default), "new_positions" or "permuted_colours": after
+        `relocation_step` the goals move, keeping their colours and their places in the
+        rewarding order (so the order of colours still pays, a remembered path does
+        not): to fresh positions clear of the old goals, of the obstacles and of the
+        players, or to a permutation of their own positions that is no symmetry of the
+        cycle (with 3 goals every permutation is one). Off by default.
+      relocation_step: the goals are where they were in states 0..relocation_step and
+        move during the next step (None: the "half" scheme's switch, dropout_step or
+        floor(N / 2), so that they move as the expert drops out).
     """
 
     world_size: float = 32.0
@@ -77,6 +90,8 @@ class TaskParams:
     dropout_step: int | None = None
     replay_path: str | None = None
     replay_player: int = 0
+    relocation: str = "none"
+    relocation_step: int | None = None
 
     def __post_init__(self) -> None:
         for name, (low, high) in RANGES.items():
@@ -111,6 +126,15 @@ class TaskParams:
                 or not 0 <= self.dropout_step <= self.episode_length):
             raise ValueError(f"TaskParams.dropout_step={self.dropout_step!r} must be None or an "
                              f"integer in [0, episode_length={self.episode_length}]")
+        if self.relocation not in RELOCATIONS:
+            raise ValueError(
+                f"TaskParams.relocation={self.relocation!r} is not one of {RELOCATIONS}")
+        if self.relocation_step is not None and (
+                isinstance(self.relocation_step, bool) or not isinstance(self.relocation_step, int)
+                or not 0 <= self.relocation_step < self.episode_length):
+            raise ValueError(f"TaskParams.relocation_step={self.relocation_step!r} must be None "
+                             f"or an integer in [0, episode_length - 1 = "
+                             f"{self.episode_length - 1}]")
         if not isinstance(self.uniform_topology, bool):
             raise ValueError(
                 f"TaskParams.uniform_topology={self.uniform_topology!r} must be True or False")
@@ -124,6 +148,16 @@ class TaskParams:
     def goal_radius(self) -> float:
         """The paper fixes the goal diameter at w/8 + 2 metres."""
         return (self.world_size / 8.0 + 2.0) / 2.0
+
+    @property
+    def relocation_at(self) -> int | None:
+        """The step during which the goals move (None: they never do)."""
+        if self.relocation == "none":
+            return None
+        last = self.relocation_step
+        if last is None:
+            last = self.dropout_step if self.dropout_step is not None else self.episode_length // 2
+        return min(last + 1, self.episode_length)
 
     @property
     def has_coplayers(self) -> bool:

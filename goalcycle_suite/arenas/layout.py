@@ -234,3 +234,85 @@ def sample_layout(params: TaskParams, rng: np.random.Generator, num_players: int
         goal_positions=goals, goal_color_ids=color_ids, orders=orders,
         crossings=topology.crossings(goals[:, :2], orders[0]),
         spawn_positions=spawns, spawn_yaws=yaws)
+
+
+_RELOCATION_ATTEMPTS = 2_000
+
+
+def _cycle_edges(order) -> frozenset:
+    order = tuple(int(g) for g in order)
+    return frozenset(zip(order, order[1:] + order[:1]))
+
+
+def _relocation_permutation(layout: WorldLayout, rng: np.random.Generator) -> np.ndarray:
+    """perm[i]: the old position goal i moves to. A derangement whose relabelling of
+    sigma's cycle is no rewarding order (so the old path does not pay), when there is
+    one (with 3 goals every derangement is a rotation of the cycle, and is taken)."""
+    n = len(layout.goal_positions)
+    rewarding = {_cycle_edges(o) for o in layout.orders}
+    fallback = None
+    for _ in range(_RELOCATION_ATTEMPTS):
+        perm = rng.permutation(n)
+        if np.any(perm == np.arange(n)):
+            continue
+        fallback = perm if fallback is None else fallback
+        # Replaying the old path visits old position p_k, where goal inverse[k] now is.
+        inverse = np.argsort(perm)
+        if _cycle_edges(inverse[list(layout.orders[0])]) not in rewarding:
+            return perm
+    if fallback is None:  # n < 2 cannot happen (num_goals >= 2), but be explicit
+        raise RuntimeError(f"no derangement of {n} goals")
+    return fallback
+
+
+def _fresh_goal_positions(layout: WorldLayout, avoid_xy: np.ndarray,
+                          rng: np.random.Generator) -> np.ndarray:
+    """n new sphere centres: inside the world, apart from each other and from the
+    obstacles, clear of the players in `avoid_xy` and (when there is room) of every old
+    sphere; else of their own old sphere only."""
+    params = layout.params
+    w, r, n = params.world_size, params.goal_radius, len(layout.goal_positions)
+    old = np.asarray(layout.goal_positions)[:, :2]
+    player_margin = r + dims.AVATAR_RADIUS + 0.5
+    for strict in (True, False):
+        for _ in range(_RELOCATION_ATTEMPTS // 4):
+            centres: list[np.ndarray] = []
+            for _ in range(400):
+                xy = rng.uniform(-w / 2 + r, w / 2 - r, size=2)
+                k = len(centres)
+                away = np.linalg.norm(old - xy[None], axis=1)
+                if (strict and np.any(away < 2 * r)) or away[k] < 2 * r:
+                    continue
+                if any(np.linalg.norm(xy - c) < 2 * r for c in centres):
+                    continue
+                if len(avoid_xy) and np.any(
+                        np.linalg.norm(avoid_xy - xy[None], axis=1) < player_margin):
+                    continue
+                if not _clear_of_obstacles(xy, layout.pillars, layout.logs, _CLEARANCE):
+                    continue
+                centres.append(xy)
+                if len(centres) == n:
+                    xy_all = np.asarray(centres)
+                    z = layout.terrain.height_at(xy_all[:, 0], xy_all[:, 1]) + dims.AVATAR_RADIUS
+                    return np.column_stack([xy_all, z])
+    raise RuntimeError(f"could not place {n} relocated goals of radius {r:.2f} m in a {w} m "
+                       f"world clear of their old places and the players")
+
+
+def relocate_goals(layout: WorldLayout, mode: str, avoid_xy, rng: np.random.Generator
+                   ) -> WorldLayout:
+    """`layout` with its goals moved (TaskParams.relocation): each goal keeps its colour
+    and its place in the rewarding orders and goes to a fresh position ("new_positions")
+    or to another goal's position ("permuted_colours"). `avoid_xy` (k, 2): the players'
+    positions, kept out of the new spheres. Pure: the caller writes it into the world."""
+    if mode == "new_positions":
+        goals = _fresh_goal_positions(layout, np.asarray(avoid_xy, dtype=float).reshape(-1, 2),
+                                      rng)
+    elif mode == "permuted_colours":
+        goals = np.asarray(layout.goal_positions)[_relocation_permutation(layout, rng)].copy()
+    else:
+        raise ValueError(f"relocation mode={mode!r} is not one of 'new_positions', "
+                         "'permuted_colours'")
+    goals.setflags(write=False)
+    return dataclasses.replace(layout, goal_positions=goals,
+                               crossings=topology.crossings(goals[:, :2], layout.orders[0]))

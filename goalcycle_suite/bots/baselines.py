@@ -6,6 +6,12 @@
                         entered it, stops when the expert is gone; no memory (CT ~ 0.75)
     follow-and-remember follows, remembers the expert's route, replays it    (CT ~ 1)
 
+and, for the analyses beyond the CT scale (ANALYSIS_BASELINES):
+
+    path replayer       follows, remembers the places the expert went to (not
+                        the goals), replays them: same CT as follow-and-remember,
+                        but it stops scoring when the goals move (eval relocation)
+
 All but random read the task's privileged snapshot (positions, the expert's last goal,
 the obstacle map), so they are baselines, not agents. Each factory has the signature
 `make_actor(env)` that `metrics.measure_ct` and the evaluation take.
@@ -16,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from goalcycle_suite.bots.expert import ExpertBot, Navigator
-from goalcycle_suite.coplayers import CoPlayer, PrivilegedActor
+from goalcycle_suite.coplayers import CoPlayer, PrivilegedActor, steer_towards
 from goalcycle_suite.snapshot import Snapshot
 
 FULL_SPEED = 1.0  # followers move at the avatar's full speed, to keep up with the expert
@@ -64,6 +70,7 @@ class Follower(CoPlayer):
         self._expert_last = None if self._alone else snapshot.players[self._expert].last_goal
         self._seen: list[int] = []   # goals the expert entered while visible, in order
         self._trail: list[int] = []  # goals the expert entered that we have yet to enter
+        self._seen_at: list[np.ndarray] = []  # where each of those goals was then
 
     def _remembered_next(self, my_last: int | None) -> int | None:
         """The goal after `my_last` in the last full cycle seen, or None without one."""
@@ -87,6 +94,7 @@ class Follower(CoPlayer):
             if expert.last_goal is not None and expert.last_goal != self._expert_last:
                 self._trail.append(expert.last_goal)
                 self._seen.append(expert.last_goal)
+                self._seen_at.append(snapshot.goal_positions[expert.last_goal])
             self._expert_last = expert.last_goal
         else:
             self._trail.clear()  # the expert is gone: a pure follower stops here
@@ -94,10 +102,73 @@ class Follower(CoPlayer):
             self._trail.pop(0)
         target = self._trail[0] if self._trail else None
         if target is None and not expert.visible and self._remember:
-            target = self._remembered_next(me.last_goal)
+            return self._replay(snapshot, player)
         if target is None:
             return np.zeros(5)
         return self._navigator.act(snapshot, player, target)
+
+    def _replay(self, snapshot: Snapshot, player: int) -> np.ndarray:
+        """The expert is gone: the next goal of the last full cycle seen."""
+        target = self._remembered_next(snapshot.players[player].last_goal)
+        if target is None:
+            return np.zeros(5)
+        return self._navigator.act(snapshot, player, target)
+
+
+class PathReplayer(Follower):
+    """Follows like the follower; once the expert is gone it replays the *places* of
+    the last full cycle the expert went through (where those goals were), not the goals.
+
+    At each remembered place it enters the goal that is there now, if any (navigating to
+    it as the follower does), else walks to the empty place and goes on to the next one.
+    In an unchanged world it is follow-and-remember; when the goals move after the
+    expert's dropout (TaskParams.relocation) it keeps walking the old path, which no
+    longer pays. A reference policy for `python -m eval relocation`.
+    """
+
+    def __init__(self, expert: int = 1):
+        super().__init__(remember=True, expert=expert)
+
+    def initialize_episode(self, snapshot: Snapshot, player: int, random_state) -> None:
+        super().initialize_episode(snapshot, player, random_state)
+        self._places: list[np.ndarray] | None = None  # the replayed cycle, once chosen
+        self._place = 0
+
+    def _remembered_places(self) -> list[np.ndarray] | None:
+        route: list[int] = []
+        places: list[np.ndarray] = []
+        for goal, at in zip(reversed(self._seen), reversed(self._seen_at)):
+            if goal in route:
+                break
+            route.insert(0, goal)
+            places.insert(0, np.array(at[:2], dtype=float))
+        return places if len(route) >= self._num_goals else None
+
+    def _replay(self, snapshot: Snapshot, player: int) -> np.ndarray:
+        me = snapshot.players[player]
+        radius = snapshot.goal_radius
+        if self._places is None:
+            self._places = self._remembered_places()
+            if self._places is None:
+                return np.zeros(5)
+            # Start after the place we are at, else at the nearest one.
+            distances = [float(np.hypot(*(me.position[:2] - p))) for p in self._places]
+            nearest = int(np.argmin(distances))
+            self._place = (nearest + 1) % len(self._places) if distances[nearest] < radius \
+                else nearest
+        place = self._places[self._place]
+        if float(np.hypot(*(me.position[:2] - place))) < 0.6 * radius:
+            self._place = (self._place + 1) % len(self._places)
+            place = self._places[self._place]
+        # The goal at that place now, if there is one.
+        offsets = np.hypot(*(snapshot.goal_positions[:, :2] - place[None]).T)
+        here = int(np.argmin(offsets))
+        if offsets[here] < radius:
+            if me.last_goal == here and float(np.hypot(*(me.position[:2] - place))) < radius:
+                self._place = (self._place + 1) % len(self._places)
+                return self._replay(snapshot, player)
+            return self._navigator.act(snapshot, player, here)
+        return steer_towards(me.position, me.yaw, place, FULL_SPEED)
 
 
 def random_policy(env, seed: int = 0) -> RandomActor:
@@ -116,9 +187,18 @@ def follow_and_remember(env) -> PrivilegedActor:
     return PrivilegedActor(env, Follower(remember=True))
 
 
+def path_replayer(env) -> PrivilegedActor:
+    return PrivilegedActor(env, PathReplayer())
+
+
 BASELINES = {
     "random": random_policy,
     "oracle": solo_oracle,
     "follower": follower,
     "remember": follow_and_remember,
+}
+
+# Reference policies of the analyses beyond the CT scale (eval relocation).
+ANALYSIS_BASELINES = {
+    "path": path_replayer,
 }

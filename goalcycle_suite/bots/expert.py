@@ -54,6 +54,7 @@ class Navigator:
 
     def __init__(self, layout, speed_fraction: float, rng: np.random.Generator):
         self.planner = GoalPlanner(layout)
+        self._layout = layout
         self._logs = np.asarray(layout.logs)
         self._speed_fraction = speed_fraction
         self._rng = rng
@@ -63,7 +64,15 @@ class Navigator:
         self._unstick_until = -1
         self._unstick_action = np.zeros(5)
 
+    def sync(self, layout) -> None:
+        """Plans anew when the world's layout changed (goals relocated mid-episode)."""
+        if layout is not self._layout and layout is not None:
+            self.planner = GoalPlanner(layout)
+            self._layout = layout
+            self._target, self._progress_distance = None, np.inf
+
     def act(self, snapshot: Snapshot, player: int, target: int) -> np.ndarray:
+        self.sync(snapshot.layout)
         me = snapshot.players[player]
         step = snapshot.step
         if target != self._target:
@@ -163,6 +172,7 @@ class ExpertBot(CoPlayer):
     # ---- acting -----------------------------------------------------------------------
 
     def _update_target(self, snapshot: Snapshot, me) -> int:
+        self._navigator.sync(snapshot.layout)
         if (self._incorrect_route is not None and snapshot.step >= self._incorrect_from_step
                 and self._route is not self._incorrect_route):
             self._route = self._incorrect_route

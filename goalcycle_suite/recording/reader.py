@@ -79,6 +79,17 @@ class Trajectory:
     truncated: bool
     end_reason: str | None
     metadata: dict[str, str] = dataclasses.field(repr=False)
+    # (step, goal positions (n, 3)) each time the goals moved (TaskParams.relocation):
+    # from state `step` on they are there; `goal_positions` is where they began.
+    goal_moves: tuple = ()
+
+    def goal_positions_at(self, step: int) -> np.ndarray:
+        """Where the goals were in state `step`."""
+        positions = self.goal_positions
+        for moved_at, moved in self.goal_moves:
+            if step >= moved_at:
+                positions = moved
+        return positions
 
     @property
     def num_steps(self) -> int:
@@ -289,4 +300,6 @@ def _trajectory(path: str, episode: dict[str, str], end: dict[str, str] | None, 
         truncated=truncated,
         end_reason=None if end is None else end.get("reason"),
         metadata=episode,
+        goal_moves=tuple((int(step), _read_only(np.asarray(goals, dtype=float)))
+                         for step, goals in json.loads((end or {}).get("goal_moves", "[]"))),
     )

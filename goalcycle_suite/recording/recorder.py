@@ -93,6 +93,8 @@ class _EpisodeFile:
         self.closed = False
         self._encoder = StepEncoder(self.num_players)
         self._goals = np.ascontiguousarray(snapshot.goal_positions, dtype=float)
+        self._goals_source = snapshot.goal_positions
+        self._goal_moves: list = []  # (step, goal positions) when the goals moved
         self._goal_r2 = float(snapshot.goal_radius) ** 2
         self._inside = np.full(self.num_players, -1, dtype=np.int64)
         self._scores = [0.0] * self.num_players
@@ -175,6 +177,8 @@ class _EpisodeFile:
         interleaved with physics steps (the interpreter's and CPU's caches stay warm).
         `lidar` is kept by reference until then (observations are fresh arrays).
         """
+        if snapshot.goal_positions is not self._goals_source:
+            self._goals_moved(snapshot)
         if action is not None:  # a copy: the caller may reuse its array
             action = action.tolist() if isinstance(action, np.ndarray) else \
                 np.asarray(action, dtype=np.float64).tolist()
@@ -183,6 +187,23 @@ class _EpisodeFile:
         self.steps += 1
         if len(queue) >= self._flush_every or self.steps == 1:
             self.flush()
+
+    def _goals_moved(self, snapshot) -> None:
+        """The goals were relocated (TaskParams.relocation): the steps before are encoded
+        with the old goals, the new world goes on /world at this step's time, and the end
+        record lists the move."""
+        self._encode()
+        self._goals_source = snapshot.goal_positions
+        self._goals = np.ascontiguousarray(snapshot.goal_positions, dtype=float)
+        self._goal_moves.append((int(snapshot.step), self._goals.tolist()))
+        # As the task scores it: a player a moved goal now covers has not entered it.
+        positions = np.array([p.position for p in snapshot.players], dtype=float)
+        within = np.square(positions[:, None, :] - self._goals[None]).sum(-1) < self._goal_r2
+        self._inside = np.where(within.any(axis=1), within.argmax(axis=1), -1)
+        if snapshot.layout is not None:
+            t = int(round(snapshot.step * dims.CONTROL_TIMESTEP * 1e9))
+            self._writer.add_message(self._channels[schemas.TOPIC_WORLD], t,
+                                     world_update(snapshot.layout), t)
 
     def flush(self) -> None:
         """Encodes the queued steps, ends the chunk and has it written out."""
@@ -272,6 +293,7 @@ class _EpisodeFile:
                 "complete": "true" if complete else "false",
                 "reason": reason,
                 "final_scores": _json(list(self._scores)),
+                "goal_moves": _json([[step, goals] for step, goals in self._goal_moves]),
             })
         finally:
             try:

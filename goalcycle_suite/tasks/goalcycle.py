@@ -16,7 +16,7 @@ from dm_env import specs
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import CLASS_AVATAR, CLASS_NONE, GoalCycleArena
-from goalcycle_suite.arenas.layout import WorldLayout, sample_layout
+from goalcycle_suite.arenas.layout import WorldLayout, relocate_goals, sample_layout
 from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA, Avatar
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
@@ -262,6 +262,11 @@ class GoalCycleTask(composer.Task):
                                 layout.goal_radius, layout.orders, layout.crossings,
                                 self._params.world_size)
         self._dropout = dropout.make_schedule(self._params, rng)
+        # Goal relocation (opt-in): its own stream, drawn after every other, so that the
+        # episode up to the move is the one without relocation.
+        self._relocate_at = self._params.relocation_at
+        if self._relocate_at is not None:
+            self._relocation_rng = np.random.default_rng(rng.integers(2**63))
         coplayer_visible = self._dropout.initial_visible()
         self._set_coplayers_visible(physics, coplayer_visible)
         self._update_avatar_sensor(data)
@@ -294,6 +299,8 @@ class GoalCycleTask(composer.Task):
         self._step_count += 1
         if self._kinematic:
             self._place_kinematic(physics)
+        if self._step_count == self._relocate_at:
+            self._relocate_goals(physics)
         # Geom poses for the sensors: mj_step leaves them one substep behind qpos.
         mujoco.mj_kinematics(model, data)
         if self._coplayers:
@@ -339,6 +346,27 @@ class GoalCycleTask(composer.Task):
             self._player_rewards = self._no_rewards
         self._inside, self._containing = current, self._inside
         return focal_reward
+
+    def _relocate_goals(self, physics) -> None:
+        """Moves the goals (TaskParams.relocation): a new layout, the goal geoms and the
+        game's goal table. A player whose centre a goal now covers counts as already in
+        it (no entry without moving)."""
+        qpos = physics.data.qpos
+        players_xy = qpos[self._xyz_adr][:, :2]
+        layout = relocate_goals(self._layout, self._params.relocation, players_xy,
+                                self._relocation_rng)
+        self._layout = layout
+        model = physics.model
+        model.geom_pos[self._goal_geom_ids] = layout.goal_positions
+        self._goal_xyz = layout.goal_positions
+        self._goal_positions_ro = read_only(layout.goal_positions)
+        self._episode_record = (self._goal_positions_ro, self._goal_colors_ro,
+                                layout.goal_radius, layout.orders, layout.crossings,
+                                self._params.world_size)
+        d2 = np.square(qpos[self._xyz_adr][:, None, :] - layout.goal_positions[None]).sum(-1)
+        within = d2 < self._goal_r2
+        self._inside = np.where(within.any(axis=1), within.argmax(axis=1), -1)
+        self._state_version += 1
 
     def _place_kinematic(self, physics) -> None:
         """Puts replayed avatars where their recording says they are at this step."""
