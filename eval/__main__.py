@@ -25,6 +25,8 @@ SECTION_HELP = {
     "generalisation": "normalised score over world, game and expert space",
     "fidelity": "the two-option test and the paper's trajectory conditions",
     "neural": "linear probes of the agent's beliefs: social and goal neurons",
+    "relocation": "path or order: the goals move after the expert drops out",
+    "selectivity": "whom it learns from: several co-players, one rewarding",
 }
 
 

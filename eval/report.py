@@ -39,7 +39,8 @@ from goalcycle_suite import seeds
 
 from eval.common import REFERENCE_POLICIES, PolicySpec, SectionResult, Settings
 
-SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural")
+SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural", "relocation",
+            "selectivity")
 SECTION_MODULES = {name: f"eval.{name}" for name in SECTIONS}
 REFERENCE_LABELS = {"random": "random", "oracle": "solo oracle", "follower": "follower",
                     "remember": "follow-and-remember", "path": "path replayer"}
