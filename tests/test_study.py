@@ -351,6 +351,11 @@ def test_recordings_only_with_the_experimenter_token(client):
     assert stats["lateness"]["steps"] >= 45 and stats["lateness"]["p99_ms"] < 1000
 
 
+def test_new_participants_are_rate_limited(client):
+    codes = [client.post("/api/participants").status_code for _ in range(40)]
+    assert codes[:30] == [200] * 30 and 429 in codes[30:]
+
+
 def test_a_restarted_server_knows_its_participants(tmp_path):
     study = small_study()
     with TestClient(create_app(study, tmp_path, token=TOKEN, warmup=False)) as c:

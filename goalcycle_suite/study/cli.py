@@ -41,6 +41,10 @@ def serve(args) -> int:
     base = f"http://{shown}:{args.port}"
     print(f"study {study.name!r}: {len(study.trials)} trials; recordings in {server.out}",
           flush=True)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: listening on {args.host}, not only this machine: participants on "
+              "the network can reach the page; use HTTPS (a reverse proxy) beyond a lab",
+              file=sys.stderr, flush=True)
     print(f"participants: {base}/", flush=True)
     print(f"experimenter: {base}/experimenter?token={server.token}", flush=True)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level,

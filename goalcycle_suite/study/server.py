@@ -65,6 +65,7 @@ HELLO_TIMEOUT = 30.0     # seconds a connection has to say who it is
 SEND_TIMEOUT = 10.0      # seconds a send may wait on a client that does not read
 MAX_BEHIND = 3           # periods late before the schedule restarts instead of catching up
 LATENESS_WINDOW = 200_000
+SIGNUP_RATE, SIGNUP_BURST = 2.0, 30  # new participants per second, and at once
 FULL_GC_EVERY = 4        # closed worlds between full garbage collections
 FULL_GC_NEVER = 10**9    # gc threshold 2: no automatic full collection
 
@@ -501,6 +502,7 @@ class StudyServer:
         self.lateness = Lateness()
         self.phases = Phases()
         self.closed_worlds = 0
+        self.signups = protocol.TokenBucket(rate=SIGNUP_RATE, burst=SIGNUP_BURST)
         self.connections: set[Connection] = set()
         self.warmup = warmup
         self.world_factory = TrialWorld
@@ -609,6 +611,8 @@ def create_app(study: Study, out, token: str | None = None, warmup: bool = True)
 
     @app.post("/api/participants")
     async def new_participant():
+        if not server.signups.take():
+            raise HTTPException(status_code=429, detail="too many new participants at once")
         participant, key = server.registry.create()
         return {"participant": participant.id, "key": key}
 
