@@ -16,6 +16,10 @@ DROPOUT_SCHEMES = ("no", "full", "half", "probabilistic")
 # every goal (its colour, its place in the order) moves to a fresh position;
 # "permuted_colours": the same positions, the goals (colours) permuted among them.
 RELOCATIONS = ("none", "new_positions", "permuted_colours")
+# What each bot co-player demonstrates (TaskParams.coplayer_roles): "expert" a rewarding
+# order (the default), "wrong" an incorrect full cycle, "noisy" a rewarding order with
+# random actions at rate distractor_noise, "random" random actions only.
+COPLAYER_ROLES = ("expert", "wrong", "noisy", "random")
 
 # Closed ranges of the numeric fields: (low, high). The paper's appendix bounds (public:
 # the ADR curriculum reads them).
@@ -62,6 +66,12 @@ class TaskParams:
         generalisation and neural-probe analyses set it.
       replay_path: the MCAP recording a "replay" co-player plays back (the world is
         rebuilt from it); replay_player: which recorded player it replays.
+      coplayer_roles: None (every bot co-player an expert, the default) or one role per
+        co-player (COPLAYER_ROLES): "expert" shows a rewarding order (noise bot_noise),
+        "wrong" an incorrect full cycle (needs >= 4 goals), "noisy" a rewarding order with
+        a random action at rate distractor_noise, "random" random actions: distractor
+        experts beside the expert, for selective social learning (eval selectivity).
+      distractor_noise: the "noisy" role's random-action rate, in [0, 1].
       relocation: "none" (default), "new_positions" or "permuted_colours": after
         `relocation_step` the goals move, keeping their colours and their places in the
         rewarding order (so the order of colours still pays, a remembered path does
@@ -92,6 +102,8 @@ class TaskParams:
     replay_player: int = 0
     relocation: str = "none"
     relocation_step: int | None = None
+    coplayer_roles: tuple[str, ...] | None = None
+    distractor_noise: float = 0.5
 
     def __post_init__(self) -> None:
         for name, (low, high) in RANGES.items():
@@ -126,6 +138,28 @@ class TaskParams:
                 or not 0 <= self.dropout_step <= self.episode_length):
             raise ValueError(f"TaskParams.dropout_step={self.dropout_step!r} must be None or an "
                              f"integer in [0, episode_length={self.episode_length}]")
+        if self.coplayer_roles is not None:
+            roles = self.coplayer_roles
+            if isinstance(roles, str) or not isinstance(roles, (tuple, list)):
+                raise ValueError(f"TaskParams.coplayer_roles={roles!r} must be None or a "
+                                 f"sequence of roles from {COPLAYER_ROLES}")
+            roles = tuple(roles)
+            object.__setattr__(self, "coplayer_roles", roles)
+            bad = [r for r in roles if r not in COPLAYER_ROLES]
+            if bad:
+                raise ValueError(f"TaskParams.coplayer_roles={roles!r}: {bad} not among "
+                                 f"{COPLAYER_ROLES}")
+            if len(roles) != self.num_coplayers:
+                raise ValueError(f"TaskParams.coplayer_roles={roles!r} names {len(roles)} "
+                                 f"roles; num_coplayers={self.num_coplayers} needs one each")
+            if "wrong" in roles and self.num_goals < 4:
+                raise ValueError(f"TaskParams.coplayer_roles={roles!r}: a 'wrong' co-player "
+                                 f"needs num_goals >= 4 (num_goals={self.num_goals} has no "
+                                 "incorrect full cycle)")
+        if isinstance(self.distractor_noise, bool) or not isinstance(
+                self.distractor_noise, (int, float)) or not 0.0 <= self.distractor_noise <= 1.0:
+            raise ValueError(f"TaskParams.distractor_noise={self.distractor_noise!r} must be a "
+                             "number in [0, 1]")
         if self.relocation not in RELOCATIONS:
             raise ValueError(
                 f"TaskParams.relocation={self.relocation!r} is not one of {RELOCATIONS}")

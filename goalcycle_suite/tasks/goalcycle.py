@@ -21,7 +21,7 @@ from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA, Avatar
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.lidar import NUM_RAYS, Lidar
-from goalcycle_suite.params import TaskParams
+from goalcycle_suite.params import COPLAYER_ROLES, TaskParams
 from goalcycle_suite.snapshot import Snapshot, make_player_snapshot, make_snapshot, read_only
 from goalcycle_suite.rules import dropout, game, geometry
 
@@ -43,12 +43,30 @@ def validate_action(action) -> np.ndarray:
     return clipped
 
 
+def role_coplayer(role: str, params: TaskParams, direction: int | None = None) -> ExpertBot:
+    """The bot that plays one of TaskParams' co-player roles (params.COPLAYER_ROLES);
+    `direction` fixes its rewarding order (0: sigma, 1: sigma^-1; None: drawn)."""
+    if role == "expert":
+        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction)
+    if role == "wrong":
+        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction,
+                         incorrect_from_step=0)
+    if role == "noisy":
+        return ExpertBot(speed=params.bot_speed, noise=params.distractor_noise,
+                         direction=direction)
+    if role == "random":
+        return ExpertBot(speed=params.bot_speed, noise=1.0, direction=direction)
+    raise ValueError(f"role={role!r} is not one of {COPLAYER_ROLES}")
+
+
 def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
     if not params.has_coplayers:
         return []
     if params.coplayer == "replay":
         from goalcycle_suite.bots.replay import ReplayCoPlayer
         return [ReplayCoPlayer(trajectory, player=params.replay_player)]
+    if params.coplayer_roles is not None:
+        return [role_coplayer(role, params) for role in params.coplayer_roles]
     return [ExpertBot(speed=params.bot_speed, noise=params.bot_noise)
             for _ in range(params.num_coplayers)]
 
