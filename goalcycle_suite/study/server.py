@@ -590,8 +590,10 @@ def create_app(study: Study, out, token: str | None = None, warmup: bool = True)
             yield
         finally:
             await server.close_all()
+            # The process's settings as they were: the server's lifespan is their scope.
             sys.setswitchinterval(switch)
             gc.set_threshold(*thresholds)
+            gc.unfreeze()
             with contextlib.suppress(ValueError):
                 gc.callbacks.remove(server.lateness.gc_callback)
 
