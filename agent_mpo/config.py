@@ -208,7 +208,7 @@ class MPOConfig:
 PRESETS: dict[str, MPOConfig] = {
     "paper": MPOConfig(preset="paper"),
     # Chosen by measurement on the 2-core machine (benchmarks/learner_speed.py,
-    # benchmarks/learning_ladder.py; README "Why the cpu preset").
+    # benchmarks/learning_ladder.py; docs/training.md, "The learning signal, and why the `cpu` preset is what it is").
     # The paper's encoder; a 256-unit LSTM, 40-decision unrolls after a 20-step burn-in,
     # batches of 8 and 16 policy samples keep the actor near 1,000 steps/s. The learning
     # signal: decisions every 4 steps (7.5 per second, so that one action moves the return),
