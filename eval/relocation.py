@@ -48,6 +48,7 @@ CONDITION_TITLES = {"none": "no relocation",
                     "permuted_colours": "same positions, colours permuted (control)"}
 DEFAULT_WORLDS = 30
 QUICK_WORLDS = 3
+MIN_REFERENCE = 1.0   # points after dropout without relocation, for a relative score
 
 
 def episode_length(settings: Settings) -> int:
@@ -143,8 +144,9 @@ def summarise(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     reference = float(np.mean([r["after"] for r in by["none"]])) if by["none"] else float("nan")
     for condition, rows in by.items():
         after = _mean_std([r["after"] for r in rows])
+        # Undefined where the agent scores (almost) nothing after dropout anyway.
         relative = (after["mean"] / reference if rows and np.isfinite(reference)
-                    and reference > 0 else None)
+                    and reference >= MIN_REFERENCE else None)
         table[condition] = {"before": _mean_std([r["before"] for r in rows]), "after": after,
                             "expert_after": _mean_std([r["expert_after"] for r in rows]),
                             "relative": relative, "worlds": len(rows)}
@@ -316,7 +318,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
         f"{numbers['seeds'][-1]}, each played in all three conditions; mean ± std over worlds.",
         table_markdown(numbers["table"]),
         "The relative score is the condition's mean score after dropout over the "
-        "no-relocation condition's (n/a where the latter is not positive). The expert goes "
+        "no-relocation condition's (n/a where the latter is under 1 point, as a pure follower's is). The expert goes "
         "on playing unseen after it drops out and replans to the moved goals: its score "
         "shows the moved world is as playable.",
         f"![scores]({figures[0]})", f"![trajectories]({figures[1]})"])
