@@ -110,9 +110,13 @@ def parse_args(argv=None):
         parser.error(f"--num-cpus={args.num_cpus} must be >= 1")
     if args.seed < 0:
         parser.error(f"--seed={args.seed} must be >= 0")
-    try:  # a bad override fails here, before anything is written
-        get_config(args.preset, args.ablation).replace(
-            **parse_overrides(args.overrides, get_config(args.preset, args.ablation)))
+    try:  # a bad override fails here, before anything is written, a task parameter too
+        config = get_config(args.preset, args.ablation)
+        if args.task:
+            config = config.replace(task=args.task)
+        config = config.replace(**parse_overrides(args.overrides, config))
+        from goalcycle_suite import suite
+        suite.task_params(config.task, **config.task_kwargs())
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     return args

@@ -136,6 +136,14 @@ def test_set_overrides_fields_and_task_parameters_and_names_what_is_wrong(tmp_pa
         run.parse_args(["--set", "epsilon=fast", "--logdir", str(tmp_path / "bad")])
     assert "epsilon takes a float" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+    # A task parameter is checked by the suite's TaskParams, naming the parameter.
+    with pytest.raises(SystemExit):
+        run.parse_args(["--set", "task.num_goals=99", "--logdir", str(tmp_path / "bad")])
+    assert "num_goals" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        run.parse_args(["--set", "task.no_such_parameter=1", "--logdir", str(tmp_path / "bad")])
+    assert "no_such_parameter" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
     args = run.parse_args(["--preset", "smoke", "--set", "epsilon=0.3",
                            "--logdir", str(tmp_path / "good")])
     assert run.resolve_config(args).epsilon == 0.3
