@@ -25,6 +25,7 @@ from mcap.stream_reader import StreamReader
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.recording import schemas
+from goalcycle_suite.recording.belief import ACTION_SIZE, BeliefTrack
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
@@ -50,6 +51,8 @@ class Trajectory:
     (TaskParams), episode_seed (the 4 ints the world was drawn from, or None), orders,
     crossings. complete: the episode ran to its end; truncated: the file was cut short
     and read with allow_truncated=True. metadata: the raw episode metadata record.
+    beliefs: the focal agent's beliefs (a BeliefTrack: the belief topics), or None when
+    the recording has none.
     """
 
     path: str
@@ -82,6 +85,7 @@ class Trajectory:
     # (step, goal positions (n, 3)) each time the goals moved (TaskParams.relocation):
     # from state `step` on they are there; `goal_positions` is where they began.
     goal_moves: tuple = ()
+    beliefs: BeliefTrack | None = None
 
     def goal_positions_at(self, step: int) -> np.ndarray:
         """Where the goals were in state `step`."""
@@ -169,6 +173,8 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
     channels: dict[int, Channel] = {}
     tf: dict[int, bytes] = {}
     steps: dict[int, bytes] = {}
+    beliefs: dict[str, list[bytes]] = {}
+    belief_topics = (schemas.TOPIC_BELIEF_POLICY, schemas.TOPIC_BELIEF_NEURONS)
     for record in records:
         if isinstance(record, Metadata):
             if record.name == schemas.METADATA_EPISODE:
@@ -186,6 +192,8 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
                 tf[record.log_time] = record.data
             elif channel.topic == schemas.TOPIC_STEP:
                 steps[record.log_time] = record.data
+            elif channel.topic in belief_topics:
+                beliefs.setdefault(channel.topic, []).append(record.data)
     if episode is None or episode.get("format") != schemas.FORMAT:
         raise RecordingError(f"{path} is an MCAP file but not a goalcycle_suite recording "
                              f"(no {schemas.METADATA_EPISODE!r} metadata record)")
@@ -196,6 +204,7 @@ def read_trajectory(path, *, allow_truncated: bool = False) -> Trajectory:
 
     try:
         rows = _step_rows(steps, tf, int(episode["num_players"]))
+        rows["beliefs"] = _belief_track(beliefs, len(rows["step"]))
     except (KeyError, ValueError, TypeError, IndexError) as error:
         raise RecordingError(f"{path}: corrupt recording: {type(error).__name__}: {error}") \
             from error
@@ -256,6 +265,41 @@ def _step_rows(steps: dict[int, bytes], tf: dict[int, bytes], players: int) -> d
     }
 
 
+def _belief_track(messages: dict[str, list[bytes]], states: int) -> BeliefTrack | None:
+    """The beliefs of states 0..states-1 (a truncated file's later ones are dropped)."""
+    if schemas.TOPIC_BELIEF_POLICY not in messages:
+        return None
+    policy = {}
+    for data in messages[schemas.TOPIC_BELIEF_POLICY]:
+        record = json.loads(data)
+        if record["step"] < states:
+            policy[record["step"]] = record
+    neurons = {}
+    for data in messages.get(schemas.TOPIC_BELIEF_NEURONS, []):
+        record = json.loads(data)
+        if record["step"] in policy:
+            neurons[record["step"]] = record["activations"]
+    order = sorted(policy)
+
+    def column(key, width):
+        out = np.full((len(order), width), np.nan)
+        for k, step in enumerate(order):
+            if policy[step][key] is not None:
+                out[k] = policy[step][key]
+        return out
+
+    names = sorted({name for row in neurons.values() for name in row})
+    return BeliefTrack(
+        steps=_read_only(np.asarray(order, dtype=np.int64)),
+        coplayer_positions=_read_only(column("coplayer_position", 3)),
+        mean_actions=_read_only(column("mean_action", ACTION_SIZE)),
+        values=_read_only(column("value", 1)[:, 0]),
+        coplayer_errors=_read_only(column("coplayer_error", 1)[:, 0]),
+        neurons={name: _read_only(np.asarray([neurons.get(step, {}).get(name, np.nan)
+                                              for step in order], dtype=float))
+                 for name in names})
+
+
 def _read_only(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
@@ -302,4 +346,5 @@ def _trajectory(path: str, episode: dict[str, str], end: dict[str, str] | None, 
         metadata=episode,
         goal_moves=tuple((int(step), _read_only(np.asarray(goals, dtype=float)))
                          for step, goals in json.loads((end or {}).get("goal_moves", "[]"))),
+        beliefs=rows["beliefs"],
     )

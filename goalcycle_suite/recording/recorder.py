@@ -15,6 +15,16 @@ closed, when the with-block exits (also on an exception), and, as a safety net, 
 wrapper is garbage-collected or the interpreter exits. While an episode runs, a chunk is
 written out every `flush_every` steps, so a file cut short by a crash is readable up to
 its last complete chunk (`read_trajectory(path, allow_truncated=True)`).
+
+An agent's belief in a state goes on the belief topics when the caller hands it over
+after choosing its action and before taking the step:
+
+        action = agent.select_action(timestep.observation)
+        env.record_belief(Belief(coplayer_position=..., mean_action=..., value=...))
+        timestep = env.step(action)
+
+The belief channels are registered at an episode's first belief: a recording without
+beliefs is byte for byte what it would be without this feature.
 """
 
 from __future__ import annotations
@@ -31,8 +41,9 @@ import numpy as np
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.recording import schemas
+from goalcycle_suite.recording.belief import Belief
 from goalcycle_suite.recording.mcap_writer import McapWriter
-from goalcycle_suite.recording.scene import StepEncoder, world_update
+from goalcycle_suite.recording.scene import StepEncoder, belief_update, world_update
 from goalcycle_suite.wrappers import EnvironmentWrapper
 
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -99,6 +110,12 @@ class _EpisodeFile:
         self._inside = np.full(self.num_players, -1, dtype=np.int64)
         self._scores = [0.0] * self.num_players
         self._queue: list = []
+        self._beliefs: list = []  # (state, snapshot, belief) not yet encoded
+        self._belief_step = -1    # the last state that has a belief
+        self._belief_channels: dict[str, int] | None = None
+        self._neuron_names: tuple[str, ...] | None = None
+        self._marker_shown = False
+        self._last_snapshot = None
         self._state_format = _state_format(self.num_players)
         self._json_goal = {None: "null", -1: "null",
                            **{g: str(g) for g in range(len(snapshot.goal_positions))}}
@@ -184,9 +201,83 @@ class _EpisodeFile:
                 np.asarray(action, dtype=np.float64).tolist()
         queue = self._queue
         queue.append((snapshot, lidar, action, reward))
+        self._last_snapshot = snapshot
         self.steps += 1
         if len(queue) >= self._flush_every or self.steps == 1:
             self.flush()
+
+    def write_belief(self, belief: Belief) -> None:
+        """Queues the belief of the last state written (the one the agent acted on); it
+        goes into the same chunks as the steps."""
+        if not isinstance(belief, Belief):
+            raise ValueError(f"belief={belief!r} is a {type(belief).__name__}; expected a "
+                             "goalcycle_suite.recording.Belief")
+        state = self.steps - 1
+        if state < 0:
+            raise ValueError("record_belief: no state is recorded yet; call reset first")
+        if state == self._belief_step:
+            raise ValueError(f"record_belief: state {state} already has a belief; one "
+                             "belief per state, handed over before the step")
+        if belief.neurons:
+            names = tuple(belief.neurons)
+            if self._neuron_names is None:
+                self._neuron_names = names
+            elif set(names) != set(self._neuron_names):
+                raise ValueError(f"Belief.neurons names {sorted(names)} in state {state}; "
+                                 f"expected this episode's names {sorted(self._neuron_names)}"
+                                 " (or none)")
+        self._register_belief_channels()
+        self._belief_step = state
+        self._beliefs.append((state, self._last_snapshot, belief))
+
+    def _register_belief_channels(self) -> None:
+        channels = self._belief_channels
+        if channels is None:
+            channels = self._belief_channels = {}
+            schema = self._writer.register_schema(
+                name="foxglove.SceneUpdate", encoding="protobuf",
+                data=schemas.file_descriptor_set(schemas.PROTOBUF_TOPICS[schemas.TOPIC_SCENE]))
+            channels[schemas.TOPIC_BELIEF_ATTENTION] = self._writer.register_channel(
+                topic=schemas.TOPIC_BELIEF_ATTENTION, message_encoding="protobuf",
+                schema_id=schema)
+            channels[schemas.TOPIC_BELIEF_POLICY] = self._json_channel(
+                schemas.TOPIC_BELIEF_POLICY, schemas.BELIEF_POLICY_SCHEMA)
+        if self._neuron_names is not None and schemas.TOPIC_BELIEF_NEURONS not in channels:
+            channels[schemas.TOPIC_BELIEF_NEURONS] = self._json_channel(
+                schemas.TOPIC_BELIEF_NEURONS, schemas.belief_neurons_schema(self._neuron_names))
+
+    def _json_channel(self, topic: str, schema: dict) -> int:
+        schema_id = self._writer.register_schema(
+            name=schema["title"], encoding="jsonschema", data=_json(schema).encode())
+        return self._writer.register_channel(topic=topic, message_encoding="json",
+                                             schema_id=schema_id)
+
+    def _encode_beliefs(self) -> None:
+        """Encodes the queued beliefs into the open chunk."""
+        channels = self._belief_channels
+        messages = []
+        for state, snapshot, belief in self._beliefs:
+            t = int(round(state * dims.CONTROL_TIMESTEP * 1e9))
+            position, error, nearest = belief.coplayer_position, None, None
+            if position is not None:
+                nearest = _nearest_visible(snapshot)
+                if nearest is not None:
+                    error = float(np.linalg.norm(np.subtract(position, nearest)))
+            if position is not None or self._marker_shown:
+                messages.append((t, channels[schemas.TOPIC_BELIEF_ATTENTION],
+                                 belief_update(t, position, nearest, error)))
+                self._marker_shown = position is not None
+            messages.append((t, channels[schemas.TOPIC_BELIEF_POLICY], _json({
+                "step": state,
+                "mean_action": None if belief.mean_action is None else list(belief.mean_action),
+                "value": belief.value,
+                "coplayer_position": None if position is None else list(position),
+                "coplayer_error": error}).encode()))
+            if belief.neurons:
+                messages.append((t, channels[schemas.TOPIC_BELIEF_NEURONS], _json(
+                    {"step": state, "activations": belief.neurons}).encode()))
+        self._writer.add_batch(messages)
+        self._beliefs.clear()
 
     def _goals_moved(self, snapshot) -> None:
         """The goals were relocated (TaskParams.relocation): the steps before are encoded
@@ -211,9 +302,11 @@ class _EpisodeFile:
         self._writer.flush()
 
     def _encode(self) -> None:
-        """Encodes the queued steps into the open chunk."""
+        """Encodes the queued steps (and beliefs) into the open chunk."""
         queue = self._queue
         if not queue:
+            if self._beliefs:
+                self._encode_beliefs()
             return
         players = [entry[0].players for entry in queue]
         steps = [entry[0].step for entry in queue]
@@ -281,6 +374,8 @@ class _EpisodeFile:
             add((t, step_channel, record.encode()))
         self._writer.add_batch(messages)
         queue.clear()
+        if self._beliefs:
+            self._encode_beliefs()
 
     def close(self, reason: str, complete: bool) -> None:
         if self.closed:
@@ -300,6 +395,21 @@ class _EpisodeFile:
                 self._writer.finish()
             finally:
                 self._stream.close()
+
+
+def _nearest_visible(snapshot):
+    """The position of the visible co-player nearest the focal player (None: none is),
+    the player the AVATAR sensor and the attention head's target describe."""
+    if snapshot is None:
+        return None
+    focal = np.asarray(snapshot.players[0].position, dtype=float)
+    best, nearest = np.inf, None
+    for player in snapshot.players[1:]:
+        if player.visible:
+            d2 = float(np.square(np.asarray(player.position, dtype=float) - focal).sum())
+            if d2 < best:
+                best, nearest = d2, tuple(float(v) for v in player.position)
+    return nearest
 
 
 class _Sink:
@@ -373,6 +483,17 @@ class RecordingEnvironment(EnvironmentWrapper):
     def paths(self) -> tuple[str, ...]:
         """Every file this wrapper has started, in order."""
         return tuple(self._paths)
+
+    def record_belief(self, belief: Belief) -> None:
+        """Records the focal agent's belief in the current state (the one it has just
+        chosen its action in): call it between choosing the action and `step`. At most
+        one per state; the first of an episode registers the belief topics
+        (schemas.TOPIC_BELIEF_*)."""
+        file = self._sink.file
+        if file is None:
+            raise ValueError("record_belief: no episode is being recorded (call reset first; "
+                             "the last state of an episode takes no belief)")
+        file.write_belief(belief)
 
     # ---- dm_env.Environment -----------------------------------------------------------
 

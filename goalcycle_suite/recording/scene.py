@@ -21,7 +21,8 @@ from goalcycle_suite.arenas.goalcycle_arena import (
     BARRIER_RGBA, LOG_RGBA, PILLAR_RGBA, RAISED_LOG_RGBA, TERRAIN_RGBA)
 from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA
 from goalcycle_suite.lidar import local_ray_directions
-from goalcycle_suite.recording.schemas import LIDAR_CLASS_RGBA, WORLD_FRAME
+from goalcycle_suite.recording.schemas import (
+    BELIEF_ENTITY, BELIEF_RGBA, LIDAR_CLASS_RGBA, WORLD_FRAME)
 
 TERRAIN_LOW_RGBA = (0.30, 0.45, 0.25, 1.0)
 TERRAIN_HIGH_RGBA = (0.70, 0.65, 0.45, 1.0)
@@ -172,6 +173,38 @@ def world_update(layout) -> bytes:
                               text=f"goal {i} ({names[i]})")
         _set_pose(text.pose, (position[0], position[1], position[2] + r + 0.5))
         _set_color(text.color, (*rgb, 1.0))
+    return update.SerializeToString()
+
+
+def belief_update(time: int, position, nearest, error) -> bytes:
+    """The /belief/attention SceneUpdate at `time` (ns): the believed co-player position
+    as a translucent yellow sphere in frame "world" with a text, and a line to the
+    nearest visible co-player (`nearest`, None: none visible) at distance `error`; with
+    no `position`, the deletion of that entity. Lifetime 0: kept until replaced."""
+    update = SceneUpdate()
+    if position is None:
+        deletion = update.deletions.add(id=BELIEF_ENTITY)
+        deletion.timestamp.FromNanoseconds(time)
+        deletion.type = deletion.MATCHING_ID
+        return update.SerializeToString()
+    entity = update.entities.add(frame_id=WORLD_FRAME, id=BELIEF_ENTITY)
+    entity.timestamp.FromNanoseconds(time)
+    sphere = entity.spheres.add()
+    _set_pose(sphere.pose, position)
+    d = 2 * dims.AVATAR_RADIUS
+    _set(sphere.size, (d, d, d))
+    _set_color(sphere.color, BELIEF_RGBA)
+    label = "believed co-player" if error is None else f"believed co-player ({error:.1f} m off)"
+    text = entity.texts.add(billboard=True, font_size=12, scale_invariant=True, text=label)
+    _set_pose(text.pose, (position[0], position[1], position[2] + 0.9))
+    _set_color(text.color, (*BELIEF_RGBA[:3], 1.0))
+    if nearest is not None:
+        line = entity.lines.add(thickness=2.0, scale_invariant=True)
+        line.type = line.LINE_STRIP
+        _set_pose(line.pose, (0.0, 0.0, 0.0))
+        for point in (position, nearest):
+            _set(line.points.add(), point)
+        _set_color(line.color, (*BELIEF_RGBA[:3], 0.8))
     return update.SerializeToString()
 
 

@@ -15,6 +15,18 @@ starting at 0), so Foxglove plays a recording at real speed. Topics:
           avatar's frame (the cloud's pose is the avatar's pose), coloured by class.
   /step   JSON (jsonschema "goalcycle.Step"), every step: the game state (below).
 
+Only in recordings whose caller handed the recorder beliefs (an agent's; see
+goalcycle_suite.recording.belief), at the time of the state the belief acted on:
+
+  /belief/attention  foxglove.SceneUpdate: the believed co-player position, a yellow
+          sphere in frame "world" (beside the true co-player of /scene), a line to the
+          nearest visible co-player and a text with the distance; deleted while the
+          belief has no position.
+  /belief/policy     JSON (jsonschema "goalcycle.BeliefPolicy"): mean action, value,
+          believed co-player position and its distance to the nearest visible co-player.
+  /belief/neurons    JSON (jsonschema "goalcycle.BeliefNeurons"): named belief units'
+          activations (e.g. the neural probe's social neurons), {"activations": {...}}.
+
 Metadata records: "goalcycle.episode" (written first: seed, TaskParams, orders, ...)
 and "goalcycle.episode_end" (written when the file is closed: steps, why, final scores).
 """
@@ -39,6 +51,11 @@ TOPIC_SCENE = "/scene"
 TOPIC_TF = "/tf"
 TOPIC_LIDAR = "/lidar"
 TOPIC_STEP = "/step"
+TOPIC_BELIEF_ATTENTION = "/belief/attention"
+TOPIC_BELIEF_POLICY = "/belief/policy"
+TOPIC_BELIEF_NEURONS = "/belief/neurons"
+BELIEF_ENTITY = "belief_coplayer"
+BELIEF_RGBA = (1.0, 0.85, 0.1, 0.6)  # the believed co-player: translucent yellow
 
 METADATA_EPISODE = "goalcycle.episode"
 METADATA_END = "goalcycle.episode_end"
@@ -84,6 +101,46 @@ STEP_SCHEMA = {
     },
     "required": ["step", "reward", "scores", "visible", "last_goal", "goal_entered"],
 }
+
+
+_NUMBER_OR_NULL = {"type": ["number", "null"]}
+
+BELIEF_POLICY_SCHEMA = {
+    "title": "goalcycle.BeliefPolicy",
+    "description": "The focal agent's belief in one state (the state its action was chosen "
+                   "in): what its policy, critic and attention head make of it.",
+    "type": "object",
+    "properties": {
+        "step": {"type": "integer", "description": "the state the belief acted on"},
+        "mean_action": {"type": ["array", "null"], "items": {"type": "number"},
+                        "description": "the policy's mean action (forward, strafe_left, "
+                                       "turn_left, look_up, jump), in [-1, 1]"},
+        "value": {**_NUMBER_OR_NULL, "description": "the value estimate"},
+        "coplayer_position": {"type": ["array", "null"], "items": {"type": "number"},
+                              "description": "the believed co-player position (x, y, z), "
+                                             "world frame, metres"},
+        "coplayer_error": {**_NUMBER_OR_NULL,
+                           "description": "metres from the believed position to the nearest "
+                                          "visible co-player (null: none visible)"},
+    },
+    "required": ["step", "mean_action", "value", "coplayer_position", "coplayer_error"],
+}
+
+
+def belief_neurons_schema(names) -> dict:
+    """The jsonschema of /belief/neurons for an episode whose beliefs name `names`."""
+    return {
+        "title": "goalcycle.BeliefNeurons",
+        "description": "Activations of named belief units in the state the belief acted on.",
+        "type": "object",
+        "properties": {
+            "step": {"type": "integer"},
+            "activations": {"type": "object",
+                            "properties": {name: {"type": "number"} for name in names},
+                            "required": list(names), "additionalProperties": False},
+        },
+        "required": ["step", "activations"],
+    }
 
 
 @functools.lru_cache(maxsize=None)
