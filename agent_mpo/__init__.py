@@ -102,6 +102,15 @@ class CheckpointActors:
         return self._make(view, seed=int(getattr(view, "seed", 0)))
 
 
+def belief_of(actor, snapshot, neurons=()):
+    """The belief that chose an Actor's last action, as a `goalcycle_suite.recording.Belief`
+    for `RecordingEnvironment.record_belief` (agent_mpo.belief): the attention head's
+    co-player position in the world frame, the mean action, the critic's value there and
+    the activations of the belief units `neurons`. None when the action was repeated."""
+    from agent_mpo.belief import belief_of as _belief_of
+    return _belief_of(actor, snapshot, neurons)
+
+
 def expert_coplayer(path: str, deterministic: bool = True):
     """A co-player driven by the agent of a checkpoint file or logdir, acting on that
     player's own observations (`goalcycle_suite.coplayers.ActorCoPlayer`):
@@ -121,4 +130,4 @@ def expert_coplayer(path: str, deterministic: bool = True):
 
 
 __all__ = ["ABLATIONS", "PRESETS", "MPOConfig", "get_config", "load_actor", "load_params",
-           "actor_factory", "expert_coplayer", "CheckpointActors"]
+           "actor_factory", "expert_coplayer", "CheckpointActors", "belief_of"]

@@ -144,6 +144,7 @@ class Actor:
         self._carry = self._initial_state()
         self._is_first = True
         self._belief = None
+        self._mean = None
         self._pending = None
         self._action = None
         self._held = 0                 # environment steps the current action was sent for
@@ -183,7 +184,7 @@ class Actor:
     def _decide(self, observation, state_before, carry, belief, mean, stddev) -> np.ndarray:
         """Samples (or takes the mean of) the decision's action and stores what the adder
         needs once its reward is known."""
-        self._carry, self._belief = carry, belief
+        self._carry, self._belief, self._mean = carry, belief, mean
         if self._deterministic:
             raw = mean
         else:
@@ -238,6 +239,30 @@ class Actor:
         (-EDAL) the core's output.
         """
         return None if self._belief is None else self._belief.copy()
+
+    @property
+    def networks(self) -> Networks:
+        return self._networks
+
+    @property
+    def params(self) -> Params:
+        """The parameters it acts with (the source's newest at the last `update`)."""
+        return self._params
+
+    @property
+    def decided(self) -> bool:
+        """Whether the last `select_action` was a decision (not a repeat of the action)."""
+        return self._action is not None and self._held == 1
+
+    @property
+    def action(self) -> np.ndarray | None:
+        """The action the last decision sent (tanh of its sample, or of the mean)."""
+        return None if self._action is None else self._action.copy()
+
+    @property
+    def mean_action(self) -> np.ndarray | None:
+        """tanh of the policy's mean at the last decision (the deterministic action)."""
+        return None if self._mean is None else np.tanh(self._mean).astype(np.float64)
 
 
 class ActorGroup:

@@ -80,6 +80,18 @@ def _expert_checkpoint(text: str) -> str:
     return text
 
 
+def _units(text: str) -> tuple[int, ...]:
+    try:
+        units = tuple(int(u) for u in text.split(",") if u.strip())
+    except ValueError:
+        units = None
+    if units is None or any(u < 0 for u in units):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated belief unit indices (integers >= 0), e.g. "
+            "17,42")
+    return units
+
+
 def _add_common(parser: argparse.ArgumentParser) -> None:
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", metavar="PATH", type=_checkpoint,
@@ -121,6 +133,10 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                         help="a trained agent (checkpoint file or logdir) as an expert: the "
                              "ct section adds the condition 'agent expert, held-out worlds' "
                              "(the held-out bot worlds with this agent driving the expert)")
+    parser.add_argument("--belief-neurons", metavar="LIST", type=_units, default=(),
+                        help="comma-separated belief units (e.g. the neural section's social "
+                             "neurons) whose activations the agent's recordings carry on "
+                             "/belief/neurons (with --checkpoint)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -175,7 +191,7 @@ def main(argv=None) -> int:
                       f"{', '.join(REFERENCE_POLICIES)}")
     from eval import policies
     try:
-        policy = policies.from_arguments(args.checkpoint, args.policy)
+        policy = policies.from_arguments(args.checkpoint, args.policy, args.belief_neurons)
         settings = Settings(quick=args.quick, workers=args.workers, seed_base=args.seed_base,
                             progress=not args.no_progress, recordings_per_section=args.recordings,
                             trial_steps=args.trial_steps,

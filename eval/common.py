@@ -33,12 +33,23 @@ class PolicySpec:
     kind: str      # "checkpoint" or "reference"
     source: str    # checkpoint path / logdir, or one of REFERENCE_POLICIES
     label: str     # how the report names it
+    # Belief units (e.g. the neural section's social neurons) whose activations an
+    # agent's recordings carry on /belief/neurons; checkpoints only.
+    belief_neurons: tuple[int, ...] = ()
 
     def __post_init__(self):
         if self.kind not in ("checkpoint", "reference"):
             raise ValueError(f"PolicySpec.kind={self.kind!r} must be 'checkpoint' or 'reference'")
         if self.kind == "reference" and self.source not in REFERENCE_POLICIES:
             raise ValueError(f"policy={self.source!r} is not one of {REFERENCE_POLICIES}")
+        units = tuple(self.belief_neurons)
+        if any(isinstance(u, bool) or not isinstance(u, int) or u < 0 for u in units):
+            raise ValueError(f"belief_neurons={self.belief_neurons!r}: expected belief unit "
+                             "indices, integers >= 0")
+        if units and self.kind != "checkpoint":
+            raise ValueError(f"belief_neurons={units!r}: only an agent checkpoint has belief "
+                             f"units (policy {self.source!r} is a reference policy)")
+        object.__setattr__(self, "belief_neurons", units)
 
 
 @dataclasses.dataclass(frozen=True)

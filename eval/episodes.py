@@ -165,7 +165,10 @@ def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None
     """Plays one episode of `policy` in `env` (closed afterwards), calling the observer.
 
     record: an MCAP path; the episode is recorded there (goalcycle_suite.recording) with
-    `source` and the policy's fields plus `metadata` as the recording's metadata.
+    `source` and the policy's fields plus `metadata` as the recording's metadata. An
+    agent checkpoint's recording also carries its belief after each decision
+    (agent_mpo.belief_of: the attention head's co-player position, the mean action, the
+    value, and the units policy.belief_neurons) on the /belief/* topics.
     """
     observer = EpisodeObserver() if observer is None else observer
     recorder = None
@@ -179,6 +182,10 @@ def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None
                           "policy_source": policy.source, **dict(metadata or {})})
             env = recorder
         actor = factory(policy)(env)
+        belief_of = None
+        if recorder is not None and policy.kind == "checkpoint":
+            import agent_mpo
+            belief_of = agent_mpo.belief_of
         observer.started(env, actor)
         timestep = env.reset()
         actor.observe_first(timestep)
@@ -186,6 +193,10 @@ def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None
         step = 0
         while not timestep.last():
             action = actor.select_action(timestep.observation)
+            if belief_of is not None:
+                belief = belief_of(actor, env.task.snapshot(env.physics), policy.belief_neurons)
+                if belief is not None:
+                    recorder.record_belief(belief)
             observer.acted(env, actor, step)
             timestep = env.step(action)
             actor.observe(action, timestep)

@@ -55,8 +55,10 @@ def make_actor_for(spec: PolicySpec) -> Callable:
     return functools.partial(_make_actor, spec)
 
 
-def from_arguments(checkpoint: str | None, policy: str | None) -> PolicySpec:
-    """The spec for the CLI's `--checkpoint PATH` or `--policy NAME` (exactly one)."""
+def from_arguments(checkpoint: str | None, policy: str | None,
+                   belief_neurons=()) -> PolicySpec:
+    """The spec for the CLI's `--checkpoint PATH` or `--policy NAME` (exactly one), and
+    `--belief-neurons` (units whose activations the agent's recordings carry)."""
     if (checkpoint is None) == (policy is None):
         raise ValueError("give exactly one of --checkpoint PATH or --policy "
                          "random|oracle|follower|remember|path")
@@ -65,6 +67,9 @@ def from_arguments(checkpoint: str | None, policy: str | None) -> PolicySpec:
         if not os.path.exists(checkpoint):
             raise ValueError(f"--checkpoint {checkpoint!r}: no such file or folder")
         label = os.path.basename(os.path.normpath(checkpoint))
-        return PolicySpec("checkpoint", checkpoint, label)
+        return PolicySpec("checkpoint", checkpoint, label, tuple(belief_neurons))
+    if belief_neurons:
+        raise ValueError(f"--belief-neurons {','.join(map(str, belief_neurons))}: only an "
+                         "agent checkpoint (--checkpoint) has belief units")
     from eval.report import REFERENCE_LABELS
     return PolicySpec("reference", policy, REFERENCE_LABELS.get(policy, policy))
