@@ -19,10 +19,9 @@ import argparse
 
 import numpy as np
 
-from goalcycle_suite import suite
+from following import trace  # benchmarks/following.py: the same episode, any policy
 from goalcycle_suite.bots.baselines import follower
 
-AVATAR_CHANNEL = 3
 BINS = ((0.0, 2.0, "0-2 m"), (2.0, 3.0, "2-3 m"), (3.0, 4.0, "3-4 m"), (4.0, 6.0, "4-6 m"),
         (6.0, 8.0, "6-8 m"), (8.0, np.inf, ">8 m"))
 
@@ -31,27 +30,13 @@ def follower_episode(task: str, seed: int, world_size: float | None = None,
                      episode_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One follower episode: per step, the focal-expert distance and whether the LIDAR
     saw the expert (the reading after each step, and the positions in that state)."""
-    kwargs = {"random": seed, "coplayer": "bot", "dropout": "no"}
+    kwargs = {"coplayer": "bot", "dropout": "no"}
     if world_size:
         kwargs["world_size"] = world_size
     if episode_length:
         kwargs["episode_length"] = episode_length
-    env = suite.load("goalcycle", task, task_kwargs=kwargs)
-    try:
-        actor = follower(env)
-        timestep = env.reset()
-        actor.observe_first(timestep)
-        distances, seen = [], []
-        while not timestep.last():
-            action = actor.select_action(timestep.observation)
-            timestep = env.step(action)
-            actor.observe(action, timestep)
-            players = env.task.snapshot(env.physics).players
-            distances.append(float(np.linalg.norm(players[1].position - players[0].position)))
-            seen.append(bool(timestep.observation["lidar"][..., AVATAR_CHANNEL].any()))
-    finally:
-        env.close()
-    return np.asarray(distances), np.asarray(seen)
+    distances, seen, _ = trace(follower, task, seed, kwargs)
+    return distances, seen
 
 
 def table(distances: np.ndarray, seen: np.ndarray) -> list[tuple[str, float, float, int]]:

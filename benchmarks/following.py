@@ -30,8 +30,10 @@ AVATAR_CHANNEL = 3  # the LIDAR's one-hot channel for an avatar
 NEAR_METRES = 4.0
 
 
-def episode(make_actor, task: str, seed: int, task_kwargs: dict) -> dict:
-    """One episode's score and per-step following figures."""
+def trace(make_actor, task: str, seed: int, task_kwargs: dict):
+    """One episode of `make_actor(env)` as the focal player: per step, the distance between
+    the focal player's and the expert's centres and whether the focal LIDAR saw the expert
+    (the reading after each step, the positions in that state); and the final score."""
     import numpy as np
 
     from goalcycle_suite import suite
@@ -46,15 +48,20 @@ def episode(make_actor, task: str, seed: int, task_kwargs: dict) -> dict:
             timestep = env.step(action)
             actor.observe(action, timestep)
             players = env.task.snapshot(env.physics).players
-            distances.append(float(np.linalg.norm(players[1].position[:2]
-                                                  - players[0].position[:2])))
+            distances.append(float(np.linalg.norm(players[1].position - players[0].position)))
             seen.append(bool(timestep.observation["lidar"][..., AVATAR_CHANNEL].max() > 0.5))
         score = float(players[0].score)
     finally:
         env.close()
+    return np.asarray(distances), np.asarray(seen), score
+
+
+def episode(make_actor, task: str, seed: int, task_kwargs: dict) -> dict:
+    """One episode's score and following figures (trace's, summarised)."""
+    import numpy as np
+    distances, seen, score = trace(make_actor, task, seed, task_kwargs)
     return {"score": score, "median_distance": float(np.median(distances)),
-            "near": float(np.mean(np.asarray(distances) < NEAR_METRES)),
-            "seen": float(np.mean(seen))}
+            "near": float(np.mean(distances < NEAR_METRES)), "seen": float(np.mean(seen))}
 
 
 def summarise(episodes: list[dict]) -> dict:
