@@ -42,3 +42,29 @@ def test_the_readme_is_a_front_page_with_the_quickstart_and_links_into_the_docs(
     for page in pages:
         assert (ROOT / "docs" / page).exists(), page
     assert len(readme.split()) < 1200, "the front page is read in two minutes"
+
+
+def python_blocks(page: str) -> list[str]:
+    blocks, current = [], None
+    for line in (ROOT / "docs" / page).read_text().splitlines():
+        if current is None and line.strip() == "```python":
+            current = []
+        elif current is not None and line.strip() == "```":
+            blocks.append("\n".join(current))
+            current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
+
+
+def test_the_suite_pages_examples_run(tmp_path):
+    """Every Python example on the suite's page runs as written (a newcomer's first code)."""
+    blocks = python_blocks("suite.md")
+    assert len(blocks) >= 4
+    for k, block in enumerate(blocks):
+        script = tmp_path / f"example_{k}.py"
+        script.write_text(block)
+        result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                                text=True, timeout=300,
+                                env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")})
+        assert result.returncode == 0, f"example {k}:\n{block}\n{result.stderr[-3000:]}"
