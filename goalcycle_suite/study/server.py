@@ -67,7 +67,7 @@ MAX_BEHIND = 3           # periods late before the schedule restarts instead of 
 LATENESS_WINDOW = 200_000
 SIGNUP_RATE, SIGNUP_BURST = 2.0, 30  # new participants per second, and at once
 FULL_GC_EVERY = 4        # closed worlds between full garbage collections
-FULL_GC_NEVER = 10**9    # gc threshold 2: no automatic full collection
+FULL_GC_NEVER = 1 << 30  # gc threshold 2: no automatic full collection
 
 
 def _now() -> str:
