@@ -30,6 +30,9 @@ from jax_cache import compilation_cache_dir
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = get_config("smoke")
+# The smoke runs below hold their actor to the learner (the smoke preset lets it run free),
+# so that the learner reports within the step budget however busy the machine is.
+RATE_LIMITED = ("--set", "samples_per_insert=1.0")
 METRIC_KEYS = {"critic_loss", "policy_loss", "attention_loss"}
 
 
@@ -88,7 +91,7 @@ def trained(tmp_path_factory):
     """One short training run of the smoke preset; (logdir, its log rows, checkpoint)."""
     logdir = tmp_path_factory.mktemp("medal_smoke")
     start = time.time()
-    rc = run.main(["--preset", "smoke", "--steps", "3000", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", *RATE_LIMITED, "--steps", "3000", "--logdir", str(logdir),
                    "--log-every", "0.5", "--seed", "3"])
     assert rc == 0
     return logdir, read_rows(logdir), final_checkpoint(logdir), time.time() - start
@@ -167,7 +170,7 @@ def test_training_run_writes_logs_events_and_a_checkpoint(trained):
         assert all(np.isfinite(row[k]) for k in METRIC_KEYS)
     assert any(np.isfinite(row["score"]) for row in rows)
     assert int(state.steps) >= learned[-1]["learner_steps"] > 0
-    assert config == SMOKE.replace(ablation="MEDAL")
+    assert config == SMOKE.replace(ablation="MEDAL", samples_per_insert=1.0)
     assert MPOConfig.from_json(json.loads((logdir / "config.json").read_text())) == config
     files, tags = event_tags(logdir)
     assert files and {"score", "critic_loss", "policy_loss", "learner_steps"} <= tags
@@ -177,7 +180,7 @@ def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
     logdir, rows, (_, state, _, counters), _ = trained
     first_learner_steps = int(state.steps)
     capsys.readouterr()
-    rc = run.main(["--preset", "smoke", "--steps", "4500", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", *RATE_LIMITED, "--steps", "4500", "--logdir", str(logdir),
                    "--log-every", "0.5", "--seed", "3"])
     assert rc == 0
     assert "resuming from" in capsys.readouterr().out
@@ -191,7 +194,7 @@ def test_a_second_run_resumes_counters_and_learner_steps(trained, capsys):
     assert counters2["env_steps"] == 4500 and counters2["episodes"] == 45
     assert int(state2.steps) > first_learner_steps
     # Running again to an already reached budget does no more steps.
-    rc = run.main(["--preset", "smoke", "--steps", "4000", "--logdir", str(logdir),
+    rc = run.main(["--preset", "smoke", *RATE_LIMITED, "--steps", "4000", "--logdir", str(logdir),
                    "--log-every", "0.5"])
     assert rc == 0
     assert final_checkpoint(logdir)[3]["env_steps"] == 4500
