@@ -10,6 +10,7 @@ import pytest
 from goalcycle_suite import suite
 from goalcycle_suite.coplayers import ActorCoPlayer
 from goalcycle_suite.pettingzoo import parallel_env
+from checkpoints import random_smoke_checkpoint
 
 
 class ScriptedActor:
@@ -112,22 +113,7 @@ def test_make_actor_must_be_callable():
 @pytest.fixture(scope="module")
 def smoke_checkpoint(tmp_path_factory):
     """A smoke-preset MEDAL checkpoint (an untrained network, N(0, 0.1^2) weights)."""
-    import jax
-
-    from agent_mpo import checkpoint
-    from agent_mpo.config import get_config
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
-    config = get_config("smoke")
-    networks = Networks(config, 5)
-    shapes = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    state = jax.tree_util.tree_map(
-        lambda leaf: (0.1 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
-        if np.issubdtype(leaf.dtype, np.floating) else np.zeros(leaf.shape, leaf.dtype), shapes)
-    logdir = tmp_path_factory.mktemp("smoke_expert")
-    checkpoint.save(str(logdir), state, config, {"env_steps": 0, "episodes": 0})
-    return str(logdir)
+    return random_smoke_checkpoint(tmp_path_factory.mktemp("smoke_expert"), scale=0.1)
 
 
 def _expert_episode(path, seed, deterministic):

@@ -15,6 +15,7 @@ from goalcycle_suite import suite
 from goalcycle_suite.recording import Belief, RecordingEnvironment, read_trajectory, schemas
 from goalcycle_suite.tasks.goalcycle import ACTION_NAMES
 from goalcycle_suite.recording.belief import ACTION_SIZE
+from checkpoints import random_smoke_checkpoint
 
 BELIEF_TOPICS = {schemas.TOPIC_BELIEF_ATTENTION, schemas.TOPIC_BELIEF_POLICY,
                  schemas.TOPIC_BELIEF_NEURONS}
@@ -23,22 +24,7 @@ BELIEF_TOPICS = {schemas.TOPIC_BELIEF_ATTENTION, schemas.TOPIC_BELIEF_POLICY,
 @pytest.fixture(scope="module")
 def smoke_checkpoint(tmp_path_factory):
     """A smoke-preset MEDAL checkpoint (an untrained network, N(0, 0.3^2) weights)."""
-    import jax
-
-    from agent_mpo import checkpoint
-    from agent_mpo.config import get_config
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
-    config = get_config("smoke")
-    networks = Networks(config, 5)
-    shapes = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    state = jax.tree_util.tree_map(
-        lambda leaf: (0.3 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
-        if np.issubdtype(leaf.dtype, np.floating) else np.zeros(leaf.shape, leaf.dtype), shapes)
-    logdir = tmp_path_factory.mktemp("smoke_agent")
-    checkpoint.save(str(logdir), state, config, {"env_steps": 0, "episodes": 0})
-    return str(logdir)
+    return random_smoke_checkpoint(tmp_path_factory.mktemp("smoke_agent"), scale=0.3)
 
 
 def _messages(path):

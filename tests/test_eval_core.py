@@ -25,6 +25,7 @@ from eval.episodes import EpisodeObserver, EpisodeSpec, build_env, play, run_epi
 from eval.parallel import run_jobs
 from goalcycle_suite import probes, suite
 from goalcycle_suite.seeds import PROBE_SEED_MIN
+from checkpoints import random_smoke_checkpoint
 
 QUICK = Settings(quick=True, progress=False, recordings_per_section=0)
 
@@ -340,23 +341,10 @@ def smoke_checkpoint(tmp_path_factory):
     """A smoke-preset MEDAL checkpoint in the training format, without training: the
     state's shapes from jax.eval_shape(init_state), every float leaf drawn from
     N(0, 0.1^2) (nothing to compile; the evaluation loads it like any checkpoint)."""
-    import jax
-
-    from agent_mpo import checkpoint
-    from agent_mpo.config import get_config
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
     from jax_cache import compilation_cache_dir
     compilation_cache_dir()
-    config = get_config("smoke")
-    networks = Networks(config, 5)
-    shapes = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    state = jax.tree_util.tree_map(
-        lambda leaf: (0.1 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
-        if np.issubdtype(leaf.dtype, np.floating) else np.zeros(leaf.shape, leaf.dtype), shapes)
     logdir = tmp_path_factory.mktemp("smoke_agent")
-    checkpoint.save(str(logdir), state, config, {"env_steps": 0, "episodes": 0})
+    random_smoke_checkpoint(logdir, scale=0.1)
     return logdir
 
 
