@@ -50,11 +50,8 @@ from goalcycle_suite.vector import VectorEnv
 CLOCKS = {"cpu": time.thread_time, "wall": time.perf_counter}
 
 
-class Single:
-    def __init__(self, task, actions, clock):
-        self.env = suite.load("goalcycle", task, task_kwargs={"random": 1})
-        self.env.reset()
-        self.actions, self.next, self.clock, self.worlds = actions[:, 0], 0, clock, 1
+class _OneEnv:
+    """Steps `self.env` (one environment or one batched one) through its actions."""
 
     def run(self, steps):
         env, chunk = self.env, self.actions[self.next:self.next + steps]
@@ -65,19 +62,18 @@ class Single:
         return self.clock() - start
 
 
-class Vector:
+class Single(_OneEnv):
+    def __init__(self, task, actions, clock):
+        self.env = suite.load("goalcycle", task, task_kwargs={"random": 1})
+        self.env.reset()
+        self.actions, self.next, self.clock, self.worlds = actions[:, 0], 0, clock, 1
+
+
+class Vector(_OneEnv):
     def __init__(self, task, actions, clock, worlds):
         self.env = VectorEnv(task, worlds, seeds=1)
         self.env.reset()
         self.actions, self.next, self.clock, self.worlds = actions[:, :worlds], 0, clock, worlds
-
-    def run(self, steps):
-        env, chunk = self.env, self.actions[self.next:self.next + steps]
-        start = self.clock()
-        for action in chunk:
-            env.step(action)
-        self.next += len(chunk)
-        return self.clock() - start
 
 
 class Singles:
@@ -155,7 +151,7 @@ class Gym:
         return self.clock() - start
 
 
-class GymVec:
+class GymVec(_OneEnv):
     def __init__(self, task, actions, clock, worlds=16):
         import gymnasium
         import goalcycle_suite.gym  # noqa: F401
@@ -164,13 +160,6 @@ class GymVec:
         self.env.reset(seed=1)
         self.actions, self.next, self.clock, self.worlds = actions[:, :worlds], 0, clock, worlds
 
-    def run(self, steps):
-        env, chunk = self.env, self.actions[self.next:self.next + steps]
-        start = self.clock()
-        for action in chunk:
-            env.step(action)
-        self.next += len(chunk)
-        return self.clock() - start
 
 
 def rollout_check(task: str, worlds: int, steps: int, clock) -> None:

@@ -35,11 +35,9 @@ PROBE = "empty_4goal_c1_b"  # three goals in view at the spawn
 LENGTH = 300  # steps: 10 s
 
 pytestmark = pytest.mark.slow
-if not (CHROMIUM and CHROMEDRIVER):
-    if os.environ.get("CI"):
-        raise RuntimeError("CI needs Debian's chromium and chromium-driver "
-                           "(scripts/system_deps.sh installs them)")
-    pytestmark = [pytest.mark.slow, pytest.mark.skip(reason="no chromium/chromedriver")]
+if not (CHROMIUM and CHROMEDRIVER):  # a missing browser fails the suite, never skips it
+    raise RuntimeError("the study page's browser test needs Debian's chromium and "
+                       "chromium-driver (scripts/system_deps.sh installs them)")
 
 # Flags for a root, GPU-less, network-less machine: no sandbox, WebGL through
 # SwiftShader, and none of Chromium's background connections.
