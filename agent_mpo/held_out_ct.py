@@ -7,8 +7,10 @@ goalcycle_suite.metrics.measure_ct on the run's task and task overrides with the
 expert (measure_ct sets each of its three episodes' dropout), one world per seed, acting
 twice: sampling actions as in training, and with the policy's mean. World seeds start at
 9e8, above every training world (< 8e8, agent_mpo.adr). Writes a JSON file (default
-LOGDIR/ct.json) with both results, their per-seed parts and the command, and prints one
-line per mode. For the paper's full evaluation (probe tasks, recall, fidelity) use
+LOGDIR/ct.json) with both results, their per-seed parts, the scores over the steps after
+the half episode's switch and the retention (goalcycle_suite.metrics.CTResult.retention:
+how much of the expert's gain the agent keeps once the expert has gone) and the command,
+and prints one line per mode. For the paper's full evaluation (probe tasks, recall, fidelity) use
 `python -m eval`.
 """
 
@@ -19,6 +21,8 @@ import dataclasses
 import json
 import os
 import sys
+
+import numpy as np
 
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN as FIRST_HELD_OUT_SEED
 
@@ -54,8 +58,14 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
                                     config.task, seeds=world_seeds, task_kwargs=task_kwargs)
+        after = {f"{part}_after": float(np.mean([getattr(s, f"{part}_after")
+                                                 for s in result.per_seed]))
+                 for part in ("full", "solo", "half")}
         out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
                      "full": result.full, "solo": result.solo, "half": result.half,
+                     # JSON has no NaN: null where the expert gained nothing after the switch
+                     "retention": result.retention if np.isfinite(result.retention) else None,
+                     **after,
                      "per_seed": [dataclasses.asdict(s) for s in result.per_seed]}
     return out
 
@@ -88,7 +98,10 @@ def main(argv=None) -> int:
     for mode in ("sampled_actions", "mean_action"):
         r = result[mode]
         print(f"{mode}: CT {r['ct']:.3f} +- {r['ct_std']:.3f} (E {r['expert']:.1f}, "
-              f"A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, A_half {r['half']:.2f})")
+              f"A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, A_half {r['half']:.2f}); "
+              f"after the half switch A_full {r['full_after']:.2f}, A_solo "
+              f"{r['solo_after']:.2f}, A_half {r['half_after']:.2f}: retention "
+              f"{float('nan') if r['retention'] is None else r['retention']:.2f}")
     print(out)
     return 0
 

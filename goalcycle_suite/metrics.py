@@ -7,6 +7,13 @@ the expert present all episode ("no" dropout), never ("full") and for the first 
 ("half"). An independent agent scores CT ~ 0, a pure follower ~ 0.75, and an agent that
 follows and then remembers ~ 1.
 
+Beside CT, `CTResult.retention` says how much of what the expert brings an agent keeps
+once the expert has gone (the paper's memorisation; the paper gives no such number): the
+ratio (A_half - A_solo) / (A_full - A_solo) of the scores over the steps after the half
+episode's switch (TaskParams.half_switch_step: floor(N/2) or the task's dropout_step).
+It is 1 for an agent that goes on as if the expert were still there, 0 for one that
+falls back to what it does alone, and negative for one that does worse than alone.
+
 `run_jobs` is the process pool that measure_ct's seeds and eval's sections (through
 eval.parallel) run their episodes in.
 """
@@ -18,7 +25,7 @@ import dataclasses
 import math
 import multiprocessing
 import os
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import tqdm
@@ -41,12 +48,17 @@ def cultural_transmission(expert: float, full: float, solo: float, half: float) 
 
 @dataclasses.dataclass(frozen=True)
 class SeedResult:
+    """One world's scores; the *_after ones count only the steps after the half
+    episode's switch (the same steps in all three episodes)."""
     seed: int
     expert: float
     full: float
     solo: float
     half: float
     ct: float
+    full_after: float
+    solo_after: float
+    half_after: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,29 +76,68 @@ class CTResult:
     def ct_std(self) -> float:
         return float(np.std([s.ct for s in self.per_seed]))
 
+    @property
+    def retention(self) -> float:
+        """(A_half - A_solo) / (A_full - A_solo) over the steps after the switch, from
+        the means over seeds; NaN where the expert's presence gained nothing there."""
+        mean = lambda field: float(np.mean([getattr(s, field) for s in self.per_seed]))
+        gain = mean("full_after") - mean("solo_after")
+        return (mean("half_after") - mean("solo_after")) / gain if gain > 0 else float("nan")
 
-def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]) -> tuple[float, float]:
-    """One episode; returns (the focal player's score, the first co-player's score)."""
+
+class EpisodeScores(NamedTuple):
+    focal: float        # the focal player's score
+    expert: float       # the first co-player's score (NaN without co-players)
+    focal_after: float  # the focal player's score over the steps after the half switch
+
+
+class _ScoreAfter:
+    """The actor, passed through, summing the focal rewards of steps t > after_step."""
+
+    def __init__(self, actor, after_step: int):
+        self._actor, self._after_step = actor, after_step
+        self.steps, self.score = 0, 0.0
+
+    def observe_first(self, timestep):
+        self._actor.observe_first(timestep)
+
+    def select_action(self, observation):
+        return self._actor.select_action(observation)
+
+    def observe(self, action, timestep):
+        self._actor.observe(action, timestep)
+        self.steps += 1
+        if self.steps > self._after_step:
+            self.score += float(timestep.reward)
+
+
+def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]) -> EpisodeScores:
+    """One episode; the focal player's score, the first co-player's, and the focal
+    player's over the steps after the half dropout's switch (TaskParams.half_switch_step)."""
     env = suite.load("goalcycle", task, task_kwargs={**task_kwargs, "random": seed})
     try:  # closed even when the actor stops the episode by raising
-        play_episode(env, make_actor(env))
+        actor = _ScoreAfter(make_actor(env), env.task.params.half_switch_step)
+        play_episode(env, actor)
         players = env.task.snapshot(env.physics).players
     finally:
         env.close()
     expert = players[1].score if len(players) > 1 else float("nan")
-    return players[0].score, expert
+    return EpisodeScores(players[0].score, expert, actor.score)
 
 
 def _seed_result(make_actor, task, seed, task_kwargs) -> SeedResult:
     kwargs = dict(task_kwargs or {})
     kwargs.setdefault("coplayer", "bot")
     # The same seed gives the same world, game and bot in all three episodes.
-    full, expert = run_episode(make_actor, task, seed, {**kwargs, "dropout": "no"})
-    solo, _ = run_episode(make_actor, task, seed, {**kwargs, "dropout": "full"})
-    half, _ = run_episode(make_actor, task, seed, {**kwargs, "dropout": "half"})
+    full = run_episode(make_actor, task, seed, {**kwargs, "dropout": "no"})
+    solo = run_episode(make_actor, task, seed, {**kwargs, "dropout": "full"})
+    half = run_episode(make_actor, task, seed, {**kwargs, "dropout": "half"})
+    expert = full.expert
     if expert <= 0:
         raise ValueError(f"task {task!r} seed {seed}: the expert scored {expert}; CT needs E > 0")
-    return SeedResult(seed, expert, full, solo, half, cultural_transmission(expert, full, solo, half))
+    return SeedResult(seed, expert, full.focal, solo.focal, half.focal,
+                      cultural_transmission(expert, full.focal, solo.focal, half.focal),
+                      full.focal_after, solo.focal_after, half.focal_after)
 
 
 def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[int] = range(8),

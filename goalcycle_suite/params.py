@@ -188,10 +188,13 @@ class TaskParams:
         """The step during which the goals move (None: they never do)."""
         if self.relocation == "none":
             return None
-        last = self.relocation_step
-        if last is None:
-            last = self.dropout_step if self.dropout_step is not None else self.episode_length // 2
+        last = self.relocation_step if self.relocation_step is not None else self.half_switch_step
         return min(last + 1, self.episode_length)
+
+    @property
+    def half_switch_step(self) -> int:
+        """The last step of the "half" dropout's visible part: dropout_step, else floor(N/2)."""
+        return self.dropout_step if self.dropout_step is not None else self.episode_length // 2
 
     @property
     def has_coplayers(self) -> bool:

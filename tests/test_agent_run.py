@@ -318,6 +318,12 @@ def test_held_out_ct_measures_the_run_on_its_own_setting_in_both_modes(trained, 
                         seeds=[900_000_000, 900_000_001], task_kwargs=result["task_kwargs"])
     assert result["mean_action"]["ct"] == pytest.approx(direct.ct)
     assert result["mean_action"]["full"] == pytest.approx(direct.full)
+    assert result["mean_action"]["half_after"] == pytest.approx(
+        np.mean([s.half_after for s in direct.per_seed]))
+    retention = result["mean_action"]["retention"]
+    assert (retention is None) == (not np.isfinite(direct.retention))
+    if retention is not None:
+        assert retention == pytest.approx(direct.retention)
     for mode in ("sampled_actions", "mean_action"):
         assert [s["seed"] for s in result[mode]["per_seed"]] == [900_000_000, 900_000_001]
         assert result[mode]["expert"] > 0 and np.isfinite(result[mode]["ct"])

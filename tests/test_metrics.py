@@ -1,5 +1,7 @@
 """The CT metric: the paper's formula, and the reference policies' places on its scale."""
 
+import dataclasses
+
 import pytest
 
 from goalcycle_suite import metrics
@@ -95,3 +97,24 @@ def test_the_pool_keeps_the_jobs_order_in_any_number_of_processes():
         metrics.run_jobs(pow, jobs, workers=0)
     with pytest.raises(ValueError, match="workers=0 must be >= 1"):
         metrics.measure_ct(baselines.random_policy, seeds=[0], workers=0)
+
+
+def test_retention_tells_remembering_from_following(results):
+    # The follower stops when the expert disappears: after the switch it scores what it
+    # scores alone (nothing), but for a goal its momentum may carry it into.
+    # Follow-and-remember keeps cycling as if the expert were there.
+    follower, remember = results["follower"], results["remember"]
+    assert abs(follower.retention) < 0.1
+    assert remember.retention > 0.8
+    for s in follower.per_seed:
+        assert s.solo_after == 0 and s.half_after <= 1 and s.full_after > 1
+
+
+def test_retention_is_nan_where_the_expert_gains_nothing_after_the_switch():
+    seed = metrics.SeedResult(0, expert=10, full=5, solo=5, half=5, ct=0.0, full_after=2,
+                              solo_after=2, half_after=1)
+    result = metrics.CTResult(ct=0.0, expert=10, full=5, solo=5, half=5, per_seed=(seed,))
+    assert result.retention != result.retention
+    gained = metrics.CTResult(ct=0.0, expert=10, full=5, solo=5, half=5, per_seed=(
+        dataclasses.replace(seed, full_after=4, half_after=3),))
+    assert gained.retention == pytest.approx(0.5)
