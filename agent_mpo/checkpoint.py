@@ -130,10 +130,16 @@ def load_latest(directory: str, template):
     return None
 
 
-def latest_config(directory: str) -> MPOConfig | None:
+def latest_metadata(directory: str) -> dict[str, Any] | None:
+    """read_metadata of the newest readable checkpoint in `directory`; None if none."""
     for path in reversed(list_checkpoints(directory)):
         try:
-            return read_metadata(path)["config"]
+            return read_metadata(path)
         except CheckpointError as e:
             logging.warning("skipping checkpoint: %s", e)
     return None
+
+
+def latest_config(directory: str) -> MPOConfig | None:
+    metadata = latest_metadata(directory)
+    return None if metadata is None else metadata["config"]

@@ -232,6 +232,14 @@ PRESETS: dict[str, MPOConfig] = {
 }
 
 
+# What a resumed run may change (`run.py --set` on an existing logdir): how the learner
+# samples, unrolls and paces itself. None of them shapes what a checkpoint holds (the
+# parameters, the optimiser and dual states); everything else is fixed by the first run.
+RESUME_CHANGEABLE = frozenset({
+    "unroll_length", "burn_in", "batch_size", "samples_per_insert", "replay_capacity",
+    "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period"})
+
+
 def parse_overrides(items: list[str], base: MPOConfig) -> dict[str, Any]:
     """`["epsilon=0.1", "task.world_size=12"]` -> replace() arguments for `base`.
 

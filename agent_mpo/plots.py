@@ -6,7 +6,9 @@ action dimension, the Q spread over policy samples against the TD error, how oft
 co-player is in the LIDAR, and the gradient norm of each loss; `plot_adr_ranges` (written
 as adr_ranges.png beside training.png for an ADR run) the randomisation ranges over
 training, one panel per parameter, as in the paper's Figure "Expansion of parameter
-randomisation ranges over time".
+randomisation ranges over time". Where a resumed run changed its learner's schedule
+(config_changes.jsonl, written by run.py), training.png and diagnostics.png mark the step
+with a dashed line.
 """
 
 from __future__ import annotations
@@ -19,6 +21,22 @@ import sys
 def read_log(logdir: str) -> list[dict]:
     with open(os.path.join(logdir, "log.jsonl")) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def read_config_changes(logdir: str) -> list[dict]:
+    """The resumes that changed the configuration: [{"env_steps", "changes"}], oldest
+    first; none for a run that never changed."""
+    path = os.path.join(logdir, "config_changes.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _mark_config_changes(ax, changes: list[dict]) -> None:
+    for change in changes:
+        label = ", ".join(f"{key} {old}->{new}" for key, (old, new) in change["changes"].items())
+        ax.axvline(change["env_steps"], color="grey", ls="--", lw=1, label=label)
 
 
 PHASES = ("1 startup and exploration", "2 learning to follow", "3 learning to remember",
@@ -64,7 +82,9 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
         panels.insert(1, ("training_ct", "training CT (last 5 sets)"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
     phases = training_phases(rows)
+    changes = read_config_changes(logdir)
     for ax, (key, title) in zip(axes, panels):
+        _mark_config_changes(ax, changes)
         for phase, start, end in phases:
             ax.axvspan(start, end, color=PHASE_COLOURS[phase - 1], alpha=0.12, lw=0,
                        label=f"phase {PHASES[phase - 1]}")
@@ -104,7 +124,9 @@ def plot_diagnostics(logdir: str, out_png: str | None = None) -> str:
     if not panels:
         raise ValueError(f"{logdir}/log.jsonl records no learning-signal diagnostics")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    changes = read_config_changes(logdir)
     for ax, (title, keys, log_scale) in zip(axes[0], panels):
+        _mark_config_changes(ax, changes)
         for key in keys:
             kept = [r for r in rows if key in r]
             if kept:

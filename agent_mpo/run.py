@@ -39,7 +39,8 @@ from agent_mpo.acting_loop import training_worlds
 from agent_mpo.actor import Actor
 from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
 from agent_mpo.adr import Orchestrator
-from agent_mpo.config import ALL_ABLATIONS, PRESETS, MPOConfig, get_config, parse_overrides
+from agent_mpo.config import (ALL_ABLATIONS, PRESETS, RESUME_CHANGEABLE, MPOConfig,
+                              get_config, parse_overrides)
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
 from agent_mpo.replay import RateLimiter, make_adder, make_replay
@@ -70,7 +71,9 @@ def parse_args(argv=None):
                         metavar="KEY=VALUE",
                         help="overrides one field of the preset's configuration (repeatable; "
                              "e.g. --set epsilon=0.1 --set task.world_size=12); a resumed "
-                             "run keeps the configuration it was saved with")
+                             "run keeps the configuration it was saved with but for the "
+                             "learner's schedule (config.RESUME_CHANGEABLE, e.g. --set "
+                             "unroll_length=120), which it records in config_changes.jsonl")
     parser.add_argument("--checkpoint-every", type=float, default=300.0,
                         help="seconds between checkpoints")
     parser.add_argument("--log-every", type=float, default=10.0, help="seconds between log rows")
@@ -281,36 +284,76 @@ def stop_on_sigterm() -> None:
 
 
 def resolve_config(args) -> MPOConfig:
-    """The run's configuration: the preset and ablation, or the one saved in --logdir."""
+    """The run's configuration: the preset and ablation, or the one saved in --logdir
+    (with the --set changes a resumed run may take)."""
     config = get_config(args.preset, args.ablation)
     if args.task:
         config = config.replace(task=args.task)
     config = config.replace(**parse_overrides(args.overrides, config))
     if args.envs_per_actor is not None:
         config = config.replace(envs_per_actor=args.envs_per_actor)
-    return prepare_logdir(config, args.logdir)
+    return prepare_logdir(config, args.logdir, args.overrides)
 
 
-def prepare_logdir(config: MPOConfig, logdir: str) -> MPOConfig:
+CONFIG_CHANGES = "config_changes.jsonl"  # a resumed run's changes, one line per resume
+
+
+def prepare_logdir(config: MPOConfig, logdir: str, overrides: list[str] = ()) -> MPOConfig:
     """Writes `config` to logdir/config.json, or the configuration of the run the logdir
-    already holds (which is then resumed as saved); returns the one to train with."""
-    saved = checkpoint.latest_config(logdir)
-    # How many worlds act together is chosen per launch, as the number of Ray workers is.
-    launch = {"task": config.task, "envs_per_actor": config.envs_per_actor}
-    if saved is not None and saved.replace(**launch) != config:
-        print(f"note: {logdir} holds a run with another configuration; resuming it as saved")
-        config = saved.replace(envs_per_actor=config.envs_per_actor)
+    already holds, resumed as saved but for the `overrides` (--set KEY=VALUE) that
+    config.RESUME_CHANGEABLE allows; returns the one to train with. A resume that changes
+    something appends {"env_steps", "changes": {key: [old, new]}} to logdir/
+    config_changes.jsonl; one that asks to change anything else raises ValueError."""
+    metadata = checkpoint.latest_metadata(logdir)
+    if metadata is not None:
+        saved = metadata["config"]
+        changes = {key: value for key, value in parse_overrides(list(overrides), saved).items()
+                   if getattr(saved, key) != value}
+        refused = sorted(set(changes) - RESUME_CHANGEABLE)
+        if refused:
+            raise ValueError(
+                f"--set {', '.join(refused)}: {logdir} holds a run saved with "
+                + ", ".join(f"{key}={getattr(saved, key)!r}" for key in refused)
+                + "; a resumed run keeps its configuration but for "
+                + ", ".join(sorted(RESUME_CHANGEABLE)) + " (start a new logdir instead)")
+        # How many worlds act together is chosen per launch, as the number of Ray workers is.
+        launch = {"task": config.task, "envs_per_actor": config.envs_per_actor}
+        if saved.replace(**launch, **changes) != config:
+            print(f"note: {logdir} holds a run with another configuration; resuming it as "
+                  "saved" + (" but for the changes below" if changes else ""))
+        config = saved.replace(envs_per_actor=config.envs_per_actor, **changes)
+        if changes:
+            record = {"env_steps": int(metadata["counters"].get("env_steps", 0)),
+                      "changes": {key: [_jsonable(getattr(saved, key)), _jsonable(value)]
+                                  for key, value in sorted(changes.items())}}
+            print("resuming with " + ", ".join(f"{key} {old} -> {new}" for key, (old, new)
+                                                in record["changes"].items())
+                  + f" from {record['env_steps']:,} environment steps on ({CONFIG_CHANGES})")
+            with open(os.path.join(logdir, CONFIG_CHANGES), "a") as f:
+                f.write(json.dumps(record) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
     os.makedirs(logdir, exist_ok=True)
-    with open(os.path.join(logdir, "config.json"), "w") as f:
+    tmp = os.path.join(logdir, "config.json.tmp")
+    with open(tmp, "w") as f:
         json.dump(config.to_json(), f, indent=2)
+    os.replace(tmp, os.path.join(logdir, "config.json"))
     return config
+
+
+def _jsonable(value):
+    return list(value) if isinstance(value, tuple) else value
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     apply_xla_flags()  # before the first JAX computation of this process
     stop_on_sigterm()
-    config = resolve_config(args)
+    try:
+        config = resolve_config(args)
+    except ValueError as error:  # a change the saved run cannot take; nothing was written
+        print(f"run.py: error: {error}", file=sys.stderr)
+        return 2
     if args.distributed == "ray":
         from agent_mpo.distributed import train_distributed
         return train_distributed(args, config)

@@ -48,7 +48,7 @@ def stage_config(stage: str, overrides: tuple[str, ...] = ()):
 
 def train(stage: str, logdir: str, steps: int, seed: int, overrides: tuple[str, ...] = ()) -> None:
     from agent_mpo import run
-    config = run.prepare_logdir(stage_config(stage, overrides), logdir)
+    config = run.prepare_logdir(stage_config(stage, overrides), logdir, list(overrides))
     run.train_embedded(config, logdir, steps, seed=seed, log_every=30.0, checkpoint_every=300.0)
 
 
