@@ -11,7 +11,8 @@ checkpoint), then measured on held-out worlds (seeds from 900000000, never train
   b  following: four_goals at 16 m with the bot always visible (ablation ME-AL). Figure:
      A_full / E, the agent's score beside the expert over the expert's.
   c  transmission: the paper's no-ADR setting (four_goals at 16 m, probabilistic dropout,
-     MEDAL). Figure: held-out CT on --eval-seeds worlds, mean +- std over worlds.
+     MEDAL). Figure: held-out CT on --eval-seeds worlds, mean +- std over worlds, and
+     the retention (goalcycle_suite.metrics.CTResult.retention).
 
 Each stage prints one line (its figure, environment steps and training wall time) and
 draws its curves (LOGDIR/<stage>/training.png and diagnostics.png). --eval-only measures
@@ -90,10 +91,13 @@ def evaluate(stage: str, logdir: str, eval_seeds: int) -> dict:
                               f"{sampled['expert']:.2f})")
         else:
             mean = result["mean_action"]
+            retention = sampled["retention"]
             out.update(ct=sampled["ct"], ct_std=sampled["ct_std"], ct_mean_action=mean["ct"],
-                       ct_mean_action_std=mean["ct_std"],
+                       ct_mean_action_std=mean["ct_std"], retention=retention,
+                       retention_mean_action=mean["retention"],
                        figure=f"CT {sampled['ct']:.2f} +- {sampled['ct_std']:.2f} "
-                              f"(mean action {mean['ct']:.2f} +- {mean['ct_std']:.2f})")
+                              f"(mean action {mean['ct']:.2f} +- {mean['ct_std']:.2f}), "
+                              f"retention {float('nan') if retention is None else retention:.2f}")
     plots.plot_training(logdir)
     plots.plot_diagnostics(logdir)
     return out
