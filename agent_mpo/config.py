@@ -217,8 +217,12 @@ PRESETS: dict[str, MPOConfig] = {
     # 16 samples at an effective sample size of 96%: the policy hardly moved). 16 worlds
     # act together (batched decisions): 1.24x the environment steps/s of one world, 1.40x
     # per CPU-second (benchmarks/distributed_speed.py --workers 0 --envs 1 4 16).
-    "cpu": MPOConfig(preset="cpu", core_size=256, head_size=256, num_samples=16, batch_size=8,
-                     unroll_length=40, burn_in=20, replay_capacity=4000, min_replay_size=16,
+    # Unrolls of 120 decisions (16 s, two of the expert's cycles in a 16 m world; the
+    # paper's 800 steps are 27 s) in batches of 4: continued from the same checkpoint for
+    # 2.4 M steps, 40-decision unrolls stopped following (held-out CT 0.00) where these
+    # reached CT 0.29 (docs/training.md). The replay holds as many decisions as before.
+    "cpu": MPOConfig(preset="cpu", core_size=256, head_size=256, num_samples=16, batch_size=4,
+                     unroll_length=120, burn_in=20, replay_capacity=1350, min_replay_size=16,
                      samples_per_insert=12.0, param_sync_period=10, action_repeat=4,
                      action_penalty_epsilon=1e-3, bootstrap_time_limit=True, epsilon=0.1,
                      envs_per_actor=16),
