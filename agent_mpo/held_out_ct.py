@@ -8,10 +8,10 @@ expert (measure_ct sets each of its three episodes' dropout), one world per seed
 twice: sampling actions as in training, and with the policy's mean. World seeds start at
 9e8, above every training world (< 8e8, agent_mpo.adr). Writes a JSON file (default
 LOGDIR/ct.json) with both results, their per-seed parts, the scores over the steps after
-the half episode's switch and the retention (goalcycle_suite.metrics.CTResult.retention:
-how much of the expert's gain the agent keeps once the expert has gone) and the command,
-and prints one line per mode. For the paper's full evaluation (probe tasks, recall, fidelity) use
-`python -m eval`.
+the half episode's switch, the retention (goalcycle_suite.metrics.CTResult.retention: how
+much of the expert's gain the agent keeps once the expert has gone) and the command, and
+prints one line per mode. For the paper's full evaluation (probe tasks, recall, fidelity)
+use `python -m eval`.
 """
 
 from __future__ import annotations
