@@ -244,6 +244,10 @@ RESUME_CHANGEABLE = frozenset({
     "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period"})
 
 
+# The file in a logdir where run.py records a resumed run's changes (one JSON line each).
+CONFIG_CHANGES = "config_changes.jsonl"
+
+
 def parse_overrides(items: list[str], base: MPOConfig) -> dict[str, Any]:
     """`["epsilon=0.1", "task.world_size=12"]` -> replace() arguments for `base`.
 

@@ -58,14 +58,12 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
                                     config.task, seeds=world_seeds, task_kwargs=task_kwargs)
-        after = {f"{part}_after": float(np.mean([getattr(s, f"{part}_after")
-                                                 for s in result.per_seed]))
-                 for part in ("full", "solo", "half")}
         out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
                      "full": result.full, "solo": result.solo, "half": result.half,
                      # JSON has no NaN: null where the expert gained nothing after the switch
                      "retention": result.retention if np.isfinite(result.retention) else None,
-                     **after,
+                     "full_after": result.full_after, "solo_after": result.solo_after,
+                     "half_after": result.half_after,
                      "per_seed": [dataclasses.asdict(s) for s in result.per_seed]}
     return out
 

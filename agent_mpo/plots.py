@@ -17,6 +17,8 @@ import json
 import os
 import sys
 
+from agent_mpo.config import CONFIG_CHANGES
+
 
 def read_log(logdir: str) -> list[dict]:
     with open(os.path.join(logdir, "log.jsonl")) as f:
@@ -26,7 +28,7 @@ def read_log(logdir: str) -> list[dict]:
 def read_config_changes(logdir: str) -> list[dict]:
     """The resumes that changed the configuration: [{"env_steps", "changes"}], oldest
     first; none for a run that never changed."""
-    path = os.path.join(logdir, "config_changes.jsonl")
+    path = os.path.join(logdir, CONFIG_CHANGES)
     if not os.path.exists(path):
         return []
     with open(path) as f:

@@ -39,8 +39,8 @@ from agent_mpo.acting_loop import training_worlds
 from agent_mpo.actor import Actor
 from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
 from agent_mpo.adr import Orchestrator
-from agent_mpo.config import (ALL_ABLATIONS, PRESETS, RESUME_CHANGEABLE, MPOConfig,
-                              get_config, parse_overrides)
+from agent_mpo.config import (ALL_ABLATIONS, CONFIG_CHANGES, PRESETS, RESUME_CHANGEABLE,
+                              MPOConfig, get_config, parse_overrides)
 from agent_mpo.learner import Learner, init_state
 from agent_mpo.networks import Networks
 from agent_mpo.replay import RateLimiter, make_adder, make_replay
@@ -293,9 +293,6 @@ def resolve_config(args) -> MPOConfig:
     if args.envs_per_actor is not None:
         config = config.replace(envs_per_actor=args.envs_per_actor)
     return prepare_logdir(config, args.logdir, args.overrides)
-
-
-CONFIG_CHANGES = "config_changes.jsonl"  # a resumed run's changes, one line per resume
 
 
 def prepare_logdir(config: MPOConfig, logdir: str, overrides: list[str] = ()) -> MPOConfig:

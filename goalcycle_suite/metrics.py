@@ -76,13 +76,27 @@ class CTResult:
     def ct_std(self) -> float:
         return float(np.std([s.ct for s in self.per_seed]))
 
+    def _mean(self, field: str) -> float:
+        return float(np.mean([getattr(s, field) for s in self.per_seed]))
+
+    @property
+    def full_after(self) -> float:
+        return self._mean("full_after")
+
+    @property
+    def solo_after(self) -> float:
+        return self._mean("solo_after")
+
+    @property
+    def half_after(self) -> float:
+        return self._mean("half_after")
+
     @property
     def retention(self) -> float:
         """(A_half - A_solo) / (A_full - A_solo) over the steps after the switch, from
         the means over seeds; NaN where the expert's presence gained nothing there."""
-        mean = lambda field: float(np.mean([getattr(s, field) for s in self.per_seed]))
-        gain = mean("full_after") - mean("solo_after")
-        return (mean("half_after") - mean("solo_after")) / gain if gain > 0 else float("nan")
+        gain = self.full_after - self.solo_after
+        return (self.half_after - self.solo_after) / gain if gain > 0 else float("nan")
 
 
 class EpisodeScores(NamedTuple):
