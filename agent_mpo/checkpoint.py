@@ -140,6 +140,56 @@ def latest_metadata(directory: str) -> dict[str, Any] | None:
     return None
 
 
+WARM_START = "warm_start.json"  # in a warm-started run's logdir: where its state came from
+
+
+def restore(logdir: str, template, warm_start: str | None = None):
+    """Where a run starts: (state or None, counters, orchestrator state or None, source).
+
+    A logdir holding a good checkpoint resumes from it (warm_start is then ignored). Else,
+    with `warm_start` (a checkpoint file or a run's logdir), the run starts from that
+    checkpoint's learner state and counters, so its steps count the experience behind
+    them, with a fresh orchestrator; the template's shapes must match (CheckpointError
+    names the array otherwise) and logdir/WARM_START records the source. Else (None,
+    zero counters, None, None): a fresh start. `source` is the checkpoint file used."""
+    counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
+    restored = load_latest(logdir, template)
+    if restored is not None:
+        path, state, _, saved = restored
+        orchestrator_state = saved.pop("orchestrator", None)
+        counters.update(saved)
+        print(f"resuming from {path} at {counters['env_steps']:,} environment steps")
+        if warm_start is not None:
+            print(f"note: {logdir} already holds a run; --warm-start {warm_start} is ignored")
+        return state, counters, orchestrator_state, path
+    if warm_start is None:
+        return None, counters, None, None
+    if os.path.isdir(warm_start):
+        loaded = load_latest(warm_start, template)
+        if loaded is None:
+            raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there")
+        path, state, config, saved = loaded
+    elif os.path.isfile(warm_start):
+        path = warm_start
+        state, config, saved = load(path, template)
+    else:
+        raise CheckpointError(f"--warm-start {warm_start!r}: no such file or folder; expected "
+                              "an agent checkpoint file or a training logdir")
+    saved.pop("orchestrator", None)
+    counters.update(saved)
+    os.makedirs(logdir, exist_ok=True)
+    record = {"checkpoint": os.path.abspath(path), "env_steps": int(counters["env_steps"]),
+              "task": config.task, "task_overrides": [list(kv) for kv in config.task_overrides],
+              "ablation": config.ablation}
+    tmp = os.path.join(logdir, WARM_START + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(tmp, os.path.join(logdir, WARM_START))
+    print(f"warm start from {path} ({config.task}, {config.ablation}) at "
+          f"{counters['env_steps']:,} environment steps")
+    return state, counters, None, path
+
+
 def latest_config(directory: str) -> MPOConfig | None:
     metadata = latest_metadata(directory)
     return None if metadata is None else metadata["config"]

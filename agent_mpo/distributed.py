@@ -479,21 +479,15 @@ class _Cluster:
                 print(f"note: {error}", file=sys.stderr)
 
 
-def _load(config: MPOConfig, logdir: str, seed: int):
+def _load(config: MPOConfig, logdir: str, seed: int, warm_start: str | None = None):
     """(counters, learner state or None, orchestrator state or None) from --logdir's newest
-    good checkpoint: the embedded mode's Training.__init__, without building anything."""
+    good checkpoint or the --warm-start one (checkpoint.restore): the embedded mode's
+    Training.__init__, without building anything."""
     from agent_mpo.learner import init_state
     from agent_mpo.networks import Networks
     networks = Networks(config, action_dim=5)
     template = jax.eval_shape(lambda k: init_state(networks, k), jax.random.PRNGKey(seed))
-    counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
-    restored = checkpoint.load_latest(logdir, template)
-    if restored is None:
-        return counters, None, None
-    path, state, _, saved = restored
-    orchestrator_state = saved.pop("orchestrator", None)
-    counters.update(saved)
-    print(f"resuming from {path} at {counters['env_steps']:,} environment steps")
+    state, counters, orchestrator_state, _ = checkpoint.restore(logdir, template, warm_start)
     return counters, state, orchestrator_state
 
 
@@ -502,7 +496,8 @@ def train_distributed(args, config: MPOConfig) -> int:
     for name in ("num_actors",):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
-    counters, state, orchestrator_state = _load(config, args.logdir, args.seed)
+    counters, state, orchestrator_state = _load(config, args.logdir, args.seed,
+                                                args.warm_start)
     if counters["env_steps"] >= args.steps:
         print(f"{args.logdir} already holds {counters['env_steps']:,} environment steps "
               f"(--steps={args.steps:,}): nothing to train")

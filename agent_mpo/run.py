@@ -98,7 +98,17 @@ def parse_args(argv=None):
                              "observations (agent_mpo.expert_coplayer), so this run is a "
                              "second generation taught by the first; the other co-players and "
                              "the training-CT episodes keep the task's bots")
+    parser.add_argument("--warm-start", default=None, metavar="PATH",
+                        help="a new logdir starts from this checkpoint (file or logdir) "
+                             "instead of from scratch: its learner state (networks, "
+                             "optimisers, duals) and its step counts, with this run's own "
+                             "configuration and task (the networks' shapes must match) and a "
+                             "fresh orchestrator; recorded in warm_start.json. A staged "
+                             "curriculum by hand: e.g. four_goals, then five_goals in 20 m")
     args = parser.parse_args(argv)
+    if args.warm_start is not None and not os.path.exists(args.warm_start):
+        parser.error(f"--warm-start {args.warm_start!r}: no such file or folder; expected "
+                     "an agent checkpoint file or a training logdir")
     if args.expert_checkpoint is not None:
         if not os.path.exists(args.expert_checkpoint):
             parser.error(f"--expert-checkpoint {args.expert_checkpoint!r}: no such file or "
@@ -129,7 +139,8 @@ class Training:
     """The shared state of one embedded run: replay, learner, counters and stop flag. It is
     also the acting loop's Progress and Orchestrator (thread-safe, under `lock`)."""
 
-    def __init__(self, config: MPOConfig, logdir: str, seed: int):
+    def __init__(self, config: MPOConfig, logdir: str, seed: int,
+                 warm_start: str | None = None):
         self.config = config
         self.logdir = logdir
         self.networks = Networks(config, action_dim=5)
@@ -139,17 +150,12 @@ class Training:
         # Loading needs only the state's structure and shapes; a fresh state is initialised
         # as one compiled computation (op by op took ~6 s on the 2-core machine).
         template = jax.eval_shape(lambda k: init_state(self.networks, k), key)
-        restored = checkpoint.load_latest(logdir, template)
-        self.counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
+        state, self.counters, saved_orchestrator, _ = checkpoint.restore(
+            logdir, template, warm_start)
         self.orchestrator = Orchestrator(config, seed)
-        if restored is not None:
-            path, state, _, counters = restored
-            saved_orchestrator = counters.pop("orchestrator", None)
-            self.counters.update(counters)
-            if saved_orchestrator is not None:
-                self.orchestrator.load_state_dict(saved_orchestrator)
-            print(f"resuming from {path} at {self.counters['env_steps']:,} environment steps")
-        else:
+        if saved_orchestrator is not None:
+            self.orchestrator.load_state_dict(saved_orchestrator)
+        if state is None:
             state = jax.jit(init_state, static_argnums=0)(self.networks, key)
         self.learner = Learner(self.networks, self.replay, state=state)
         self.stop = threading.Event()
@@ -353,7 +359,11 @@ def main(argv=None) -> int:
         return 2
     if args.distributed == "ray":
         from agent_mpo.distributed import train_distributed
-        return train_distributed(args, config)
+        try:
+            return train_distributed(args, config)
+        except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
+            print(f"run.py: error: {error}", file=sys.stderr)
+            return 2
 
     limit_blas_threads()
     make_env = None
@@ -362,9 +372,13 @@ def main(argv=None) -> int:
         with open(os.path.join(args.logdir, "expert.json"), "w") as f:
             json.dump({"expert_checkpoint": os.path.abspath(args.expert_checkpoint)}, f)
         print(f"expert: the agent of {args.expert_checkpoint} drives the first co-player")
-    return train_embedded(config, args.logdir, args.steps, seed=args.seed,
-                          log_every=args.log_every, checkpoint_every=args.checkpoint_every,
-                          make_env=make_env)
+    try:
+        return train_embedded(config, args.logdir, args.steps, seed=args.seed,
+                              log_every=args.log_every, checkpoint_every=args.checkpoint_every,
+                              make_env=make_env, warm_start=args.warm_start)
+    except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
+        print(f"run.py: error: {error}", file=sys.stderr)
+        return 2
 
 
 def expert_training_env(path: str):
@@ -391,12 +405,13 @@ def expert_training_env(path: str):
 
 def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
                    log_every: float = 10.0, checkpoint_every: float = 300.0,
-                   make_env=None) -> int:
+                   make_env=None, warm_start: str | None = None) -> int:
     """The embedded run: actor and learner threads until `steps` environment steps in
     all (resuming from logdir's newest good checkpoint), logging and checkpointing from
     this thread. `config` is the one prepare_logdir returned for logdir; `make_env`
-    optionally replaces the training worlds (agent_mpo.acting_loop.TrainingWorld)."""
-    training = Training(config, logdir, seed)
+    optionally replaces the training worlds (agent_mpo.acting_loop.TrainingWorld);
+    `warm_start` (checkpoint.restore) starts a new logdir from another run's checkpoint."""
+    training = Training(config, logdir, seed, warm_start)
     log = ScalarLog(logdir)
     threads = [threading.Thread(target=act, args=(training, seed, steps, make_env),
                                 name="actor", daemon=True),
