@@ -165,10 +165,16 @@ def restore(logdir: str, template, warm_start: str | None = None):
     if warm_start is None:
         return None, counters, None, None
     if os.path.isdir(warm_start):
-        loaded = load_latest(warm_start, template)
-        if loaded is None:
-            raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there")
-        path, state, config, saved = loaded
+        errors = []
+        for path in reversed(list_checkpoints(warm_start)):
+            try:
+                state, config, saved = load(path, template)
+                break
+            except CheckpointError as e:  # corrupt, or networks of another shape
+                errors.append(str(e))
+        else:
+            raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there"
+                                  + (f" that fits this run ({errors[0]})" if errors else ""))
     elif os.path.isfile(warm_start):
         path = warm_start
         state, config, saved = load(path, template)

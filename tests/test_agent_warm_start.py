@@ -1,0 +1,105 @@
+"""run.py --warm-start: a new logdir starts from another run's checkpoint (its learner
+state and step counts) under its own configuration and task (checkpoint.restore)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from agent_mpo import checkpoint, run
+from agent_mpo.config import MPOConfig, get_config
+from agent_mpo.learner import init_state
+from agent_mpo.networks import Networks
+from checkpoints import random_smoke_checkpoint
+from jax_cache import compilation_cache_dir
+
+SMOKE = get_config("smoke")
+compilation_cache_dir()
+
+
+def template(config=SMOKE):
+    networks = Networks(config, 5)
+    return jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
+
+
+def leaves(state):
+    return [np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(state)]
+
+
+def test_a_new_logdir_takes_the_source_state_and_counts_its_steps(tmp_path, capsys):
+    source = random_smoke_checkpoint(tmp_path / "source", 0.1, env_steps=1234)
+    [source_file] = checkpoint.list_checkpoints(source)
+    _, expected, _, _ = checkpoint.load_latest(source, template())
+    state, counters, orchestrator, used = checkpoint.restore(
+        str(tmp_path / "new"), template(), warm_start=source)
+    assert used == source_file and orchestrator is None   # a fresh orchestrator
+    assert counters == {"env_steps": 1234, "episodes": 0, "ct_steps": 0}
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(state), leaves(expected)))
+    assert "warm start from" in capsys.readouterr().out
+    record = json.loads((tmp_path / "new" / checkpoint.WARM_START).read_text())
+    assert record["checkpoint"] == source_file and record["env_steps"] == 1234
+    assert record["task"] == SMOKE.task
+    # The checkpoint file itself serves as well as its logdir.
+    state2, _, _, _ = checkpoint.restore(str(tmp_path / "new2"), template(), source_file)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(state2), leaves(expected)))
+
+
+def test_a_logdir_with_its_own_checkpoint_resumes_and_ignores_the_warm_start(tmp_path, capsys):
+    source = random_smoke_checkpoint(tmp_path / "source", 0.1, seed=1, env_steps=50)
+    own = random_smoke_checkpoint(tmp_path / "own", 0.1, seed=2, env_steps=900)
+    _, expected, _, _ = checkpoint.load_latest(own, template())
+    state, counters, _, _ = checkpoint.restore(own, template(), warm_start=source)
+    assert counters["env_steps"] == 900
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(state), leaves(expected)))
+    out = capsys.readouterr().out
+    assert "resuming from" in out and "is ignored" in out
+    assert not (tmp_path / "own" / checkpoint.WARM_START).exists()
+
+
+def test_no_warm_start_and_no_checkpoint_is_a_fresh_start(tmp_path):
+    assert checkpoint.restore(str(tmp_path), template()) == (
+        None, {"env_steps": 0, "episodes": 0, "ct_steps": 0}, None, None)
+
+
+def test_networks_that_do_not_fit_are_refused_by_name(tmp_path, capsys):
+    source = random_smoke_checkpoint(tmp_path / "source", 0.1)
+    bigger = SMOKE.replace(core_size=SMOKE.core_size * 2)
+    with pytest.raises(checkpoint.CheckpointError, match=r"has shape .* expected"):
+        checkpoint.restore(str(tmp_path / "new"), template(bigger), warm_start=source)
+    assert not (tmp_path / "new" / checkpoint.WARM_START).exists()
+    # The command line says so and trains nothing.
+    logdir = tmp_path / "cli"
+    assert run.main(["--preset", "smoke", "--set", f"core_size={bigger.core_size}",
+                     "--logdir", str(logdir), "--warm-start", source]) == 2
+    assert "run.py: error:" in capsys.readouterr().err
+    assert not checkpoint.list_checkpoints(str(logdir))
+
+
+def test_a_missing_source_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        run.parse_args(["--warm-start", str(tmp_path / "nowhere")])
+    assert info.value.code == 2
+    assert "--warm-start" in capsys.readouterr().err
+    with pytest.raises(checkpoint.CheckpointError, match="no readable checkpoint"):
+        checkpoint.restore(str(tmp_path / "new"), template(), warm_start=str(tmp_path))
+
+
+def test_a_warm_started_run_trains_its_own_task_from_the_source_steps(tmp_path):
+    # A trained source: random optimiser moments (random_smoke_checkpoint) cannot train on.
+    source = str(tmp_path / "source")
+    common = ["--preset", "smoke", "--set", "samples_per_insert=1.0", "--log-every", "0.5"]
+    assert run.main(common + ["--steps", "1000", "--logdir", source]) == 0
+    assert SMOKE.task != "five_goals"
+    source_learner_steps = int(checkpoint.load_latest(source, template())[1].steps)
+    logdir = tmp_path / "five"
+    assert run.main(common + ["--task", "five_goals", "--steps", "2500", "--logdir",
+                              str(logdir), "--warm-start", source]) == 0
+    saved = MPOConfig.from_json(json.loads((logdir / "config.json").read_text()))
+    assert saved.task == "five_goals"
+    _, state, config, counters = checkpoint.load_latest(str(logdir), template())
+    assert config.task == "five_goals"
+    assert counters["env_steps"] == 2500     # 1,000 from the source, 1,500 trained here
+    assert int(state.steps) > source_learner_steps > 0   # the learner went on from it
+    rows = [json.loads(line) for line in (logdir / "log.jsonl").read_text().splitlines()]
+    assert rows and all(row["env_steps"] >= 1000 for row in rows)
