@@ -24,7 +24,7 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
-from agent_mpo.config import MPOConfig
+from agent_mpo.config import WARM_START, MPOConfig
 
 FILE_PATTERN = "checkpoint_{step:010d}.safetensors"
 _STEP = re.compile(r"checkpoint_(\d{10})\.safetensors$")
@@ -138,9 +138,6 @@ def latest_metadata(directory: str) -> dict[str, Any] | None:
         except CheckpointError as e:
             logging.warning("skipping checkpoint: %s", e)
     return None
-
-
-WARM_START = "warm_start.json"  # in a warm-started run's logdir: where its state came from
 
 
 def restore(logdir: str, template, warm_start: str | None = None):

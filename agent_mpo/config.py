@@ -246,6 +246,8 @@ RESUME_CHANGEABLE = frozenset({
 
 # The file in a logdir where run.py records a resumed run's changes (one JSON line each).
 CONFIG_CHANGES = "config_changes.jsonl"
+# The file in a warm-started run's logdir naming the checkpoint it started from.
+WARM_START = "warm_start.json"
 
 
 def parse_overrides(items: list[str], base: MPOConfig) -> dict[str, Any]:

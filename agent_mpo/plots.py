@@ -8,7 +8,8 @@ as adr_ranges.png beside training.png for an ADR run) the randomisation ranges o
 training, one panel per parameter, as in the paper's Figure "Expansion of parameter
 randomisation ranges over time". Where a resumed run changed its learner's schedule
 (config_changes.jsonl, written by run.py), training.png and diagnostics.png mark the step
-with a dashed line.
+with a dashed line. A warm-started run (warm_start.json, run.py --warm-start) is drawn
+after its source run's log up to the warm start, which a dotted line marks.
 """
 
 from __future__ import annotations
@@ -17,12 +18,45 @@ import json
 import os
 import sys
 
-from agent_mpo.config import CONFIG_CHANGES
+from agent_mpo.config import CONFIG_CHANGES, WARM_START
 
 
 def read_log(logdir: str) -> list[dict]:
     with open(os.path.join(logdir, "log.jsonl")) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def read_warm_start(logdir: str) -> dict | None:
+    """warm_start.json of a run started from another run's checkpoint; None otherwise."""
+    path = os.path.join(logdir, WARM_START)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def read_history(logdir: str) -> tuple[list[dict], list[dict], dict | None]:
+    """(rows, config changes, warm start record) of the run in `logdir`, after those of
+    the run it was warm-started from up to the warm start, where that run's log.jsonl is
+    found (in the source checkpoint's folder: its path as recorded, or relative to
+    `logdir`)."""
+    rows, changes = read_log(logdir), read_config_changes(logdir)
+    record = read_warm_start(logdir)
+    if record is None:
+        return rows, changes, None
+    source = os.path.dirname(record["checkpoint"])
+    for folder in (source, os.path.join(logdir, source)):
+        if os.path.exists(os.path.join(folder, "log.jsonl")):
+            before = lambda items: [r for r in items if r["env_steps"] <= record["env_steps"]]
+            return (before(read_log(folder)) + rows,
+                    before(read_config_changes(folder)) + changes, record)
+    return rows, changes, record
+
+
+def _mark_warm_start(ax, record: dict | None) -> None:
+    if record is not None:
+        ax.axvline(record["env_steps"], color="grey", ls=":", lw=1.5,
+                   label=f"warm start from {record['task']}")
 
 
 def read_config_changes(logdir: str) -> list[dict]:
@@ -76,7 +110,7 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_log(logdir)
+    rows, changes, warm_start = read_history(logdir)
     steps = [r["env_steps"] for r in rows]
     panels = [("score", "score (last 20 episodes)"), ("critic_loss", "critic loss"),
               ("policy_loss", "policy loss"), ("attention_loss", "attention loss")]
@@ -84,9 +118,9 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
         panels.insert(1, ("training_ct", "training CT (last 5 sets)"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
     phases = training_phases(rows)
-    changes = read_config_changes(logdir)
     for ax, (key, title) in zip(axes, panels):
         _mark_config_changes(ax, changes)
+        _mark_warm_start(ax, warm_start)
         for phase, start, end in phases:
             ax.axvspan(start, end, color=PHASE_COLOURS[phase - 1], alpha=0.12, lw=0,
                        label=f"phase {PHASES[phase - 1]}")
@@ -121,14 +155,14 @@ def plot_diagnostics(logdir: str, out_png: str | None = None) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_log(logdir)
+    rows, changes, warm_start = read_history(logdir)
     panels = [p for p in DIAGNOSTIC_PANELS if any(k in r for r in rows for k in p[1])]
     if not panels:
         raise ValueError(f"{logdir}/log.jsonl records no learning-signal diagnostics")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
-    changes = read_config_changes(logdir)
     for ax, (title, keys, log_scale) in zip(axes[0], panels):
         _mark_config_changes(ax, changes)
+        _mark_warm_start(ax, warm_start)
         for key in keys:
             kept = [r for r in rows if key in r]
             if kept:

@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from agent_mpo import checkpoint, run
-from agent_mpo.config import MPOConfig, get_config
+from agent_mpo import checkpoint, plots, run
+from agent_mpo.config import CONFIG_CHANGES, WARM_START, MPOConfig, get_config
 from agent_mpo.learner import init_state
 from agent_mpo.networks import Networks
 from checkpoints import random_smoke_checkpoint
@@ -37,7 +37,7 @@ def test_a_new_logdir_takes_the_source_state_and_counts_its_steps(tmp_path, caps
     assert counters == {"env_steps": 1234, "episodes": 0, "ct_steps": 0}
     assert all(np.array_equal(a, b) for a, b in zip(leaves(state), leaves(expected)))
     assert "warm start from" in capsys.readouterr().out
-    record = json.loads((tmp_path / "new" / checkpoint.WARM_START).read_text())
+    record = json.loads((tmp_path / "new" / WARM_START).read_text())
     assert record["checkpoint"] == source_file and record["env_steps"] == 1234
     assert record["task"] == SMOKE.task
     # The checkpoint file itself serves as well as its logdir.
@@ -54,7 +54,7 @@ def test_a_logdir_with_its_own_checkpoint_resumes_and_ignores_the_warm_start(tmp
     assert all(np.array_equal(a, b) for a, b in zip(leaves(state), leaves(expected)))
     out = capsys.readouterr().out
     assert "resuming from" in out and "is ignored" in out
-    assert not (tmp_path / "own" / checkpoint.WARM_START).exists()
+    assert not (tmp_path / "own" / WARM_START).exists()
 
 
 def test_no_warm_start_and_no_checkpoint_is_a_fresh_start(tmp_path):
@@ -67,7 +67,7 @@ def test_networks_that_do_not_fit_are_refused_by_name(tmp_path, capsys):
     bigger = SMOKE.replace(core_size=SMOKE.core_size * 2)
     with pytest.raises(checkpoint.CheckpointError, match=r"has shape .* expected"):
         checkpoint.restore(str(tmp_path / "new"), template(bigger), warm_start=source)
-    assert not (tmp_path / "new" / checkpoint.WARM_START).exists()
+    assert not (tmp_path / "new" / WARM_START).exists()
     # The command line says so and trains nothing.
     logdir = tmp_path / "cli"
     assert run.main(["--preset", "smoke", "--set", f"core_size={bigger.core_size}",
@@ -103,3 +103,28 @@ def test_a_warm_started_run_trains_its_own_task_from_the_source_steps(tmp_path):
     assert int(state.steps) > source_learner_steps > 0   # the learner went on from it
     rows = [json.loads(line) for line in (logdir / "log.jsonl").read_text().splitlines()]
     assert rows and all(row["env_steps"] >= 1000 for row in rows)
+
+
+def test_the_plots_draw_the_source_run_before_the_warm_start(tmp_path):
+    def write_log(folder, steps):
+        folder.mkdir()
+        (folder / "log.jsonl").write_text("".join(json.dumps(
+            {"env_steps": n, "score": n / 1000, "critic_loss": 1.0, "policy_loss": 1.0,
+             "attention_loss": 0.2, "q_spread": 0.01, "td_error": 0.1}) + "\n" for n in steps))
+    write_log(tmp_path / "source", [100, 200, 300, 400])   # 400: after the warm start
+    (tmp_path / "source" / CONFIG_CHANGES).write_text("".join(json.dumps(
+        {"env_steps": n, "changes": {"unroll_length": [40, 120]}}) + "\n" for n in (150, 350)))
+    write_log(tmp_path / "new", [300, 500])
+    (tmp_path / "new" / WARM_START).write_text(json.dumps(
+        {"checkpoint": "../source/checkpoint_0000000009.safetensors", "env_steps": 250,
+         "task": "four_goals"}))
+    rows, changes, record = plots.read_history(str(tmp_path / "new"))
+    assert [r["env_steps"] for r in rows] == [100, 200, 300, 500]
+    assert [c["env_steps"] for c in changes] == [150] and record["env_steps"] == 250
+    for draw in (plots.plot_training, plots.plot_diagnostics):
+        with open(draw(str(tmp_path / "new")), "rb") as f:
+            assert f.read().startswith(b"\x89PNG")
+    # A source whose log is not found leaves the run's own rows, still marked.
+    (tmp_path / "source" / "log.jsonl").unlink()
+    rows, changes, record = plots.read_history(str(tmp_path / "new"))
+    assert [r["env_steps"] for r in rows] == [300, 500] and changes == [] and record
