@@ -1,9 +1,11 @@
 """A training run's CT on held-out worlds of its own setting:
 
     python -m agent_mpo.held_out_ct LOGDIR [--seeds 8] [--first-seed 900000000] [--out FILE]
+                                           [--task TASK] [--set task.NAME=VALUE ...]
 
 Loads the newest good checkpoint in LOGDIR (or the checkpoint file given) and runs
-goalcycle_suite.metrics.measure_ct on the run's task and task overrides with the bot as
+goalcycle_suite.metrics.measure_ct on the run's task and task overrides (or, for a
+transfer test, another task and task parameters given by --task and --set) with the bot as
 expert (measure_ct sets each of its three episodes' dropout), one world per seed, acting
 twice: sampling actions as in training, and with the policy's mean. World seeds start at
 9e8, above every training world (< 8e8, agent_mpo.adr). Writes a JSON file (default
@@ -21,6 +23,7 @@ import dataclasses
 import json
 import os
 import sys
+from typing import Sequence
 
 import numpy as np
 
@@ -38,26 +41,52 @@ def _newest_readable(directory: str) -> str:
     raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
 
 
-def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED) -> dict:
+def evaluation_setting(path: str, task: str | None = None, task_settings: Sequence[str] = ()):
+    """(checkpoint file, task, task_kwargs) that held_out_ct evaluates: the newest good
+    checkpoint at `path` on the run's own task and task parameters, or on `task` with the
+    parameters changed by `task_settings` (["task.world_size=20", ...], as run.py's --set
+    takes them); the bot is the expert, and measure_ct sets each episode's dropout. A bad
+    task or parameter raises ValueError or TypeError here, before any episode."""
+    from agent_mpo import checkpoint
+    from agent_mpo.config import parse_overrides
+    from goalcycle_suite import suite
+
+    for item in task_settings:
+        if not item.startswith("task."):
+            raise ValueError(f"--set {item!r}: only task parameters (task.NAME=VALUE) "
+                             "change where a checkpoint is evaluated")
+    if task is not None and task not in suite.TASKS:
+        raise ValueError(f"--task {task!r} is not a GoalCycle3D task; valid tasks are "
+                         f"{sorted(suite.TASKS)}")
+    checkpoint_file = _newest_readable(path) if os.path.isdir(path) else path
+    config = checkpoint.read_metadata(checkpoint_file)["config"]
+    config = config.replace(task=task or config.task,
+                            **parse_overrides(list(task_settings), config))
+    task_kwargs = {**config.task_kwargs(), "coplayer": "bot"}
+    task_kwargs.pop("dropout", None)  # measure_ct's three episodes set it
+    suite.task_params(config.task, **task_kwargs)
+    return checkpoint_file, config.task, task_kwargs
+
+
+def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED,
+                task: str | None = None, task_settings: Sequence[str] = ()) -> dict:
     """{"sampled_actions": ..., "mean_action": ..., "seeds", "checkpoint", "task",
-    "task_kwargs"}: measure_ct's results for the newest good checkpoint at `path`."""
-    from agent_mpo import actor_factory, checkpoint
+    "task_kwargs"}: measure_ct's results for the newest good checkpoint at `path` in
+    `evaluation_setting(path, task, task_settings)`."""
+    from agent_mpo import actor_factory
     from goalcycle_suite import metrics
 
     if seeds < 1:
         raise ValueError(f"seeds={seeds!r} must be >= 1")
     if first_seed < 0:
         raise ValueError(f"first_seed={first_seed!r} must be >= 0")
-    checkpoint_file = _newest_readable(path) if os.path.isdir(path) else path
-    config = checkpoint.read_metadata(checkpoint_file)["config"]
-    task_kwargs = {**config.task_kwargs(), "coplayer": "bot"}
-    task_kwargs.pop("dropout", None)  # measure_ct's three episodes set it
+    checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings)
     world_seeds = range(first_seed, first_seed + seeds)
-    out = {"checkpoint": os.path.basename(checkpoint_file), "task": config.task,
+    out = {"checkpoint": os.path.basename(checkpoint_file), "task": task,
            "task_kwargs": task_kwargs, "seeds": [first_seed, first_seed + seeds - 1]}
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
-                                    config.task, seeds=world_seeds, task_kwargs=task_kwargs)
+                                    task, seeds=world_seeds, task_kwargs=task_kwargs)
         out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
                      "full": result.full, "solo": result.solo, "half": result.half,
                      # JSON has no NaN: null where the expert gained nothing after the switch
@@ -77,6 +106,12 @@ def main(argv=None) -> int:
                         help="the first world's seed (default 900000000)")
     parser.add_argument("--out", help="JSON file to write (default PATH/ct.json for a logdir, "
                                       "else beside the checkpoint)")
+    parser.add_argument("--task", default=None,
+                        help="evaluate on this task instead of the run's (a transfer test)")
+    parser.add_argument("--set", dest="task_settings", action="append", default=[],
+                        metavar="task.NAME=VALUE",
+                        help="changes one of the run's task parameters for the evaluation "
+                             "(repeatable; e.g. --set task.world_size=20)")
     args = parser.parse_args(argv)
     from agent_mpo.process_settings import limit_blas_threads
     limit_blas_threads()  # this process acts one observation at a time
@@ -84,7 +119,12 @@ def main(argv=None) -> int:
         parser.error(f"--seeds={args.seeds} must be >= 1")
     if args.first_seed < 0:
         parser.error(f"--first-seed={args.first_seed} must be >= 0")
-    result = held_out_ct(args.path, args.seeds, args.first_seed)
+    try:
+        evaluation_setting(args.path, args.task, args.task_settings)
+    except (ValueError, TypeError) as error:  # a bad --task or --set
+        parser.error(str(error))
+    result = held_out_ct(args.path, args.seeds, args.first_seed, args.task,
+                         args.task_settings)
     result["command"] = "python -m agent_mpo.held_out_ct " + " ".join(
         argv if argv is not None else sys.argv[1:])
     directory = args.path if os.path.isdir(args.path) else os.path.dirname(args.path)

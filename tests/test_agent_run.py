@@ -333,6 +333,28 @@ def test_held_out_ct_measures_the_run_on_its_own_setting_in_both_modes(trained, 
     assert "--seeds=0 must be >= 1" in capsys.readouterr().err
 
 
+def test_held_out_ct_evaluates_on_another_setting_when_asked(trained, tmp_path, capsys):
+    from agent_mpo import held_out_ct
+    logdir = str(trained[0])
+    out = tmp_path / "transfer.json"
+    assert held_out_ct.main([logdir, "--seeds", "1", "--task", "five_goals", "--set",
+                             "task.world_size=18", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["task"] == "five_goals"
+    assert result["task_kwargs"]["world_size"] == 18
+    assert result["task_kwargs"]["episode_length"] == 100   # the run's other parameters
+    assert "--task five_goals" in result["command"]
+    assert result["sampled_actions"]["expert"] > 0
+    # What cannot change where a checkpoint is evaluated, or does not exist, is refused
+    # before any episode, naming it.
+    for argv, named in ((["--set", "epsilon=0.5"], "only task parameters"),
+                        (["--set", "task.bogus=1"], "bogus"),
+                        (["--task", "nine_goals"], "'nine_goals' is not a GoalCycle3D task")):
+        with pytest.raises(SystemExit):
+            held_out_ct.main([logdir, "--seeds", "1", "--out", str(out)] + argv)
+        assert named in capsys.readouterr().err
+
+
 def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):
     logdir, rows, (_, _, config, counters), _ = trained
     saved = counters["orchestrator"]
