@@ -162,16 +162,13 @@ def restore(logdir: str, template, warm_start: str | None = None):
     if warm_start is None:
         return None, counters, None, None
     if os.path.isdir(warm_start):
-        errors = []
-        for path in reversed(list_checkpoints(warm_start)):
-            try:
-                state, config, saved = load(path, template)
-                break
-            except CheckpointError as e:  # corrupt, or networks of another shape
-                errors.append(str(e))
-        else:
-            raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there"
-                                  + (f" that fits this run ({errors[0]})" if errors else ""))
+        loaded = load_latest(warm_start, template)
+        if loaded is None:
+            found = list_checkpoints(warm_start)
+            if found:
+                load(found[-1], template)  # raises, naming why the newest does not fit
+            raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there")
+        path, state, config, saved = loaded
     elif os.path.isfile(warm_start):
         path = warm_start
         state, config, saved = load(path, template)
