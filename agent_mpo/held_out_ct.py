@@ -11,8 +11,11 @@ twice: sampling actions as in training, and with the policy's mean. World seeds 
 9e8, above every training world (< 8e8, agent_mpo.adr). Writes a JSON file (default
 LOGDIR/ct.json) with both results, their per-seed parts, the scores over the steps after
 the half episode's switch, the retention (goalcycle_suite.metrics.CTResult.retention: how
-much of the expert's gain the agent keeps once the expert has gone) and the command, and
-prints one line per mode. For the paper's full evaluation (probe tasks, recall, fidelity)
+much of the expert's gain the agent keeps once the expert has gone), the checkpoint's
+environment steps, whether this is the run's own setting (not a transfer test) and the
+command, and prints one line per mode. `python -m agent_mpo.plots` draws a run's
+own-setting results (its ct.json and held_out/*.json) beside its training CT. For the
+paper's full evaluation (probe tasks, recall, fidelity)
 use `python -m eval`.
 """
 
@@ -70,9 +73,11 @@ def evaluation_setting(path: str, task: str | None = None, task_settings: Sequen
 
 def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED,
                 task: str | None = None, task_settings: Sequence[str] = ()) -> dict:
-    """{"sampled_actions": ..., "mean_action": ..., "seeds", "checkpoint", "task",
-    "task_kwargs"}: measure_ct's results for the newest good checkpoint at `path` in
-    `evaluation_setting(path, task, task_settings)`."""
+    """{"sampled_actions": ..., "mean_action": ..., "seeds", "checkpoint", "env_steps",
+    "task", "task_kwargs", "own_setting"}: measure_ct's results for the newest good
+    checkpoint at `path` (trained for `env_steps`) in `evaluation_setting(path, task,
+    task_settings)`; `own_setting` is false for a transfer test (`task` or
+    `task_settings` given)."""
     from agent_mpo import actor_factory
     from goalcycle_suite import metrics
 
@@ -80,10 +85,15 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
         raise ValueError(f"seeds={seeds!r} must be >= 1")
     if first_seed < 0:
         raise ValueError(f"first_seed={first_seed!r} must be >= 0")
+    own_setting = task is None and not task_settings  # not a transfer test
     checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings)
     world_seeds = range(first_seed, first_seed + seeds)
-    out = {"checkpoint": os.path.basename(checkpoint_file), "task": task,
-           "task_kwargs": task_kwargs, "seeds": [first_seed, first_seed + seeds - 1]}
+    from agent_mpo import checkpoint
+    counters = checkpoint.read_metadata(checkpoint_file)["counters"]
+    out = {"checkpoint": os.path.basename(checkpoint_file),
+           "env_steps": counters["env_steps"], "task": task, "task_kwargs": task_kwargs,
+           "own_setting": own_setting,  # what agent_mpo.plots draws
+           "seeds": [first_seed, first_seed + seeds - 1]}
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
                                     task, seeds=world_seeds, task_kwargs=task_kwargs)

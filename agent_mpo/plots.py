@@ -9,14 +9,20 @@ training, one panel per parameter, as in the paper's Figure "Expansion of parame
 randomisation ranges over time". Where a resumed run changed its learner's schedule
 (config_changes.jsonl, written by run.py), training.png and diagnostics.png mark the step
 with a dashed line. A warm-started run (warm_start.json, run.py --warm-start) is drawn
-after its source run's log up to the warm start, which a dotted line marks.
+after its source run's log up to the warm start, which a dotted line marks. The CT panel
+also draws the held-out CT of the run's checkpoints (`read_held_out`: what
+agent_mpo.held_out_ct wrote into the run's folder), the paper's evaluation CT beside its
+training CT.
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import sys
+
+import numpy as np
 
 from agent_mpo.config import CONFIG_CHANGES, WARM_START
 
@@ -42,15 +48,62 @@ def read_history(logdir: str) -> tuple[list[dict], list[dict], dict | None]:
     `logdir`)."""
     rows, changes = read_log(logdir), read_config_changes(logdir)
     record = read_warm_start(logdir)
+    folder = _source_folder(logdir, record)
+    if folder is None:
+        return rows, changes, record
+    before = lambda items: [r for r in items if r["env_steps"] <= record["env_steps"]]
+    return (before(read_log(folder)) + rows,
+            before(read_config_changes(folder)) + changes, record)
+
+
+def _source_folder(logdir: str, record: dict | None) -> str | None:
+    """The folder of a warm start's source checkpoint, if its log.jsonl is there (the
+    path as recorded, or relative to `logdir`)."""
     if record is None:
-        return rows, changes, None
+        return None
     source = os.path.dirname(record["checkpoint"])
     for folder in (source, os.path.join(logdir, source)):
         if os.path.exists(os.path.join(folder, "log.jsonl")):
-            before = lambda items: [r for r in items if r["env_steps"] <= record["env_steps"]]
-            return (before(read_log(folder)) + rows,
-                    before(read_config_changes(folder)) + changes, record)
-    return rows, changes, record
+            return folder
+    return None
+
+
+def read_held_out(logdir: str) -> list[dict]:
+    """The held-out CT of the run's checkpoints on its own setting, oldest first, after
+    its warm start's source run's up to the warm start: one entry per checkpoint,
+    {"env_steps", "worlds", "ct", "ct_se", "mean_action_ct", "mean_action_ct_se"}, the
+    per-world CTs pooled over every file that measured it (`ct.json` and `held_out/*.json`
+    as agent_mpo.held_out_ct writes them; transfer tests, `own_setting` false, are left
+    out, and so are files without `env_steps`)."""
+    measured: dict[int, dict[str, dict[int, float]]] = {}
+    paths = [os.path.join(logdir, "ct.json")] + sorted(
+        glob.glob(os.path.join(logdir, "held_out", "*.json")))
+    for path in paths:
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            result = json.load(f)
+        if (not isinstance(result, dict) or not result.get("own_setting")
+                or "env_steps" not in result):
+            continue
+        worlds = measured.setdefault(int(result["env_steps"]), {})
+        for mode in ("sampled_actions", "mean_action"):
+            worlds.setdefault(mode, {}).update(
+                {s["seed"]: s["ct"] for s in result[mode]["per_seed"]})
+    entries = []
+    for env_steps, worlds in sorted(measured.items()):
+        entry = {"env_steps": env_steps, "worlds": len(worlds["sampled_actions"])}
+        for mode, key in (("sampled_actions", "ct"), ("mean_action", "mean_action_ct")):
+            values = np.array(list(worlds[mode].values()))
+            entry[key] = float(values.mean())
+            entry[key + "_se"] = float(values.std() / np.sqrt(len(values)))
+        entries.append(entry)
+    record = read_warm_start(logdir)
+    folder = _source_folder(logdir, record)
+    if folder is not None:
+        entries = [e for e in read_held_out(folder)
+                   if e["env_steps"] <= record["env_steps"]] + entries
+    return entries
 
 
 def _mark_warm_start(ax, record: dict | None) -> None:
@@ -114,8 +167,9 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
     steps = [r["env_steps"] for r in rows]
     panels = [("score", "score (last 20 episodes)"), ("critic_loss", "critic loss"),
               ("policy_loss", "policy loss"), ("attention_loss", "attention loss")]
-    if any("training_ct" in r for r in rows):
-        panels.insert(1, ("training_ct", "training CT (last 5 sets)"))
+    held_out = read_held_out(logdir)
+    if held_out or any("training_ct" in r for r in rows):
+        panels.insert(1, ("training_ct", "CT: training (last 5 sets), held-out"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
     phases = training_phases(rows)
     for ax, (key, title) in zip(axes, panels):
@@ -125,6 +179,12 @@ def plot_training(logdir: str, out_png: str | None = None) -> str:
             ax.axvspan(start, end, color=PHASE_COLOURS[phase - 1], alpha=0.12, lw=0,
                        label=f"phase {PHASES[phase - 1]}")
         ax.plot(steps, [r.get(key, float("nan")) for r in rows], color="black", lw=1)
+        if key == "training_ct" and held_out:
+            points = ax.errorbar(
+                [e["env_steps"] for e in held_out], [e["ct"] for e in held_out],
+                yerr=[e["ct_se"] for e in held_out], fmt="o", ms=4, capsize=2,
+                color="tab:green", label="held-out CT (mean, standard error)")
+            ax.legend(handles=[points], fontsize=7, loc="lower right")
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)

@@ -307,7 +307,10 @@ def test_held_out_ct_measures_the_run_on_its_own_setting_in_both_modes(trained, 
     assert held_out_ct.main([logdir, "--seeds", "2", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["seeds"] == [900_000_000, 900_000_001]
-    assert result["checkpoint"] == os.path.basename(final_checkpoint(logdir)[0])
+    checkpoint_file, _, _, counters = final_checkpoint(logdir)
+    assert result["checkpoint"] == os.path.basename(checkpoint_file)
+    assert result["env_steps"] == counters["env_steps"] > 0
+    assert result["own_setting"] is True  # what agent_mpo.plots draws for the run
     assert result["task"] == "four_goals" and result["task_kwargs"]["coplayer"] == "bot"
     assert "dropout" not in result["task_kwargs"]  # measure_ct sets it per episode
     assert result["command"].startswith("python -m agent_mpo.held_out_ct")
@@ -344,6 +347,7 @@ def test_held_out_ct_evaluates_on_another_setting_when_asked(trained, tmp_path, 
     assert result["task_kwargs"]["world_size"] == 18
     assert result["task_kwargs"]["episode_length"] == 100   # the run's other parameters
     assert "--task five_goals" in result["command"]
+    assert result["own_setting"] is False  # a transfer test: not drawn as the run's CT
     assert result["sampled_actions"]["expert"] > 0
     # What cannot change where a checkpoint is evaluated, or does not exist, is refused
     # before any episode, naming it.
