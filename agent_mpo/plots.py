@@ -72,15 +72,14 @@ def read_held_out(logdir: str) -> list[dict]:
     """The held-out CT of the run's checkpoints on its own setting, oldest first, after
     its warm start's source run's up to the warm start: one entry per checkpoint,
     {"env_steps", "worlds", "ct", "ct_se", "mean_action_ct", "mean_action_ct_se"}, the
-    per-world CTs pooled over every file that measured it (`ct.json` and `held_out/*.json`
-    as agent_mpo.held_out_ct writes them; transfer tests, `own_setting` false, are left
-    out, and so are files without `env_steps`)."""
+    per-world CTs pooled over every file that measured it (`ct*.json` and
+    `held_out/*.json` as agent_mpo.held_out_ct writes them; transfer tests, `own_setting` false, are left
+    out, and so are files without `env_steps`). The source run's points are on its own
+    setting, as its log is."""
     measured: dict[int, dict[str, dict[int, float]]] = {}
-    paths = [os.path.join(logdir, "ct.json")] + sorted(
+    paths = sorted(glob.glob(os.path.join(logdir, "ct*.json"))) + sorted(
         glob.glob(os.path.join(logdir, "held_out", "*.json")))
     for path in paths:
-        if not os.path.exists(path):
-            continue
         with open(path) as f:
             result = json.load(f)
         if (not isinstance(result, dict) or not result.get("own_setting")

@@ -61,7 +61,7 @@ def test_held_out_ct_is_pooled_per_checkpoint_and_drawn_beside_the_training_ct(t
     # re-measured world counts once; a transfer test and a file without steps do not count.
     _held_out_file(tmp_path / "ct.json", 500, [1, 2], [0.2, 0.4])
     _held_out_file(tmp_path / "held_out" / "more.json", 500, [2, 3], [0.4, 0.9])
-    _held_out_file(tmp_path / "held_out" / "early.json", 200, [1], [0.05])
+    _held_out_file(tmp_path / "ct_early.json", 200, [1], [0.05])
     _held_out_file(tmp_path / "held_out" / "transfer.json", 500, [1], [0.99], own_setting=False)
     (tmp_path / "held_out" / "following.json").write_text(json.dumps({"score": 3.0}))
     entries = plots.read_held_out(str(tmp_path))
