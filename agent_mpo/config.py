@@ -237,11 +237,14 @@ PRESETS: dict[str, MPOConfig] = {
 
 
 # What a resumed run may change (`run.py --set` on an existing logdir): how the learner
-# samples, unrolls and paces itself. None of them shapes what a checkpoint holds (the
-# parameters, the optimiser and dual states); everything else is fixed by the first run.
+# samples, unrolls and paces itself, and how hard the action penalty pulls
+# (action_penalty_epsilon, while it stays on: its dual is in a checkpoint only when it is
+# on). None of them shapes what a checkpoint holds (the parameters, the optimiser and
+# dual states); everything else is fixed by the first run.
 RESUME_CHANGEABLE = frozenset({
     "unroll_length", "burn_in", "batch_size", "samples_per_insert", "replay_capacity",
-    "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period"})
+    "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period",
+    "action_penalty_epsilon"})
 
 
 # The file in a logdir where run.py records a resumed run's changes (one JSON line each).

@@ -319,6 +319,13 @@ def prepare_logdir(config: MPOConfig, logdir: str, overrides: list[str] = ()) ->
                 + ", ".join(f"{key}={getattr(saved, key)!r}" for key in refused)
                 + "; a resumed run keeps its configuration but for "
                 + ", ".join(sorted(RESUME_CHANGEABLE)) + " (start a new logdir instead)")
+        penalty = changes.get("action_penalty_epsilon")
+        if penalty is not None and (penalty > 0) != (saved.action_penalty_epsilon > 0):
+            raise ValueError(
+                f"--set action_penalty_epsilon={penalty!r}: {logdir} holds a run saved with "
+                f"action_penalty_epsilon={saved.action_penalty_epsilon!r}; a resumed run may "
+                "change the action penalty's bound but not turn the penalty on or off "
+                "(start a new logdir instead)")
         # How many worlds act together is chosen per launch, as the number of Ray workers is.
         launch = {"task": config.task, "envs_per_actor": config.envs_per_actor}
         if saved.replace(**launch, **changes) != config:

@@ -59,7 +59,7 @@ def test_a_resume_refuses_what_would_change_the_saved_run(tmp_path, item, named,
     random_smoke_checkpoint(logdir, 0.1)
     before = (tmp_path / "config.json").exists()
     with pytest.raises(ValueError, match=r"a resumed run keeps its configuration but for "
-                                         r"batch_size, burn_in") as error:
+                                         r"action_penalty_epsilon, batch_size, burn_in") as error:
         run.prepare_logdir(SMOKE, logdir, [item])
     assert named in str(error.value) and "start a new logdir" in str(error.value)
     assert (tmp_path / "config.json").exists() == before   # nothing was written
@@ -70,8 +70,9 @@ def test_a_resume_refuses_what_would_change_the_saved_run(tmp_path, item, named,
 
 
 def test_the_changeable_fields_leave_a_checkpoint_loadable():
-    # None of them is a network size or a loss setting: a checkpoint's contents do not
-    # depend on them, so the same saved state loads under either value.
+    # None of them is a network size: a checkpoint's contents do not depend on them, so
+    # the same saved state loads under either value (the action penalty's bound while
+    # the penalty stays on; its dual exists only then, so turning it on or off is refused).
     import jax
 
     from agent_mpo.learner import init_state
@@ -79,12 +80,33 @@ def test_the_changeable_fields_leave_a_checkpoint_loadable():
     shapes = lambda config: jax.tree_util.tree_map(
         lambda leaf: (leaf.shape, leaf.dtype), jax.eval_shape(
             lambda key: init_state(Networks(config, 5), key), jax.random.PRNGKey(0)))
-    base = shapes(SMOKE)
+    penalised = SMOKE.replace(action_penalty_epsilon=1e-3)
     changed = {"unroll_length": 9, "burn_in": 2, "batch_size": 3, "samples_per_insert": 2.0,
                "replay_capacity": 50, "min_replay_size": 4, "rate_limit_buffer": 8.0,
-               "param_sync_period": 3, "diagnostics_period": 7}
+               "param_sync_period": 3, "diagnostics_period": 7,
+               "action_penalty_epsilon": 1e-2}
     assert set(changed) == RESUME_CHANGEABLE
-    assert shapes(SMOKE.replace(**changed)) == base
+    assert shapes(penalised.replace(**changed)) == shapes(penalised)
+    assert shapes(SMOKE) != shapes(penalised)
+
+
+def test_a_resume_may_change_the_action_penalty_but_not_turn_it_on_or_off(tmp_path):
+    on, off = str(tmp_path / "on"), str(tmp_path / "off")
+    penalised = SMOKE.replace(action_penalty_epsilon=1e-3)
+    random_smoke_checkpoint(on, 0.1, config=penalised, env_steps=500)
+    stronger = run.prepare_logdir(SMOKE, on, ["action_penalty_epsilon=0.01"])
+    assert stronger == penalised.replace(action_penalty_epsilon=0.01)
+    assert plots.read_config_changes(on) == [
+        {"env_steps": 500, "changes": {"action_penalty_epsilon": [1e-3, 0.01]}}]
+    with pytest.raises(ValueError, match=r"--set action_penalty_epsilon=0.0: .* saved with "
+                                         r"action_penalty_epsilon=0.001; .* not turn the "
+                                         r"penalty on or off"):
+        run.prepare_logdir(SMOKE, on, ["action_penalty_epsilon=0"])
+    random_smoke_checkpoint(off, 0.1)
+    with pytest.raises(ValueError, match=r"action_penalty_epsilon=0.01: .* saved with "
+                                         r"action_penalty_epsilon=0.0;"):
+        run.prepare_logdir(SMOKE, off, ["action_penalty_epsilon=0.01"])
+    assert not (tmp_path / "off" / run.CONFIG_CHANGES).exists()
 
 
 def test_training_png_marks_a_schedule_change(tmp_path):
