@@ -2,7 +2,7 @@
 
     python benchmarks/vector_speed.py [--task five_goals] [--sizes 1 4 16] [--steps 1200]
                                       [--repeats 5] [--chunk 50] [--clock cpu] [--gym]
-                                      [--rollout] [--profile]
+                                      [--rollout] [--mujoco-share] [--profile]
 
 In one process pinned to one core, with the task's default co-player (the bot) and
 random focal actions:
@@ -28,6 +28,13 @@ the median of its per-repeat ratio to the single environment.
 one `mujoco.rollout.rollout` call for the B worlds (one thread), and whether the two
 give the same bits over 50 control steps (rollout restarts every call from a state
 without the solver's warm start unless it is passed, and returns no warm start).
+--mujoco-share: the time spent inside MuJoCo's own calls (mj_step, the LIDAR's
+mj_multiRay, the avatars' mj_ray and mj_geomDistance, mj_kinematics, ...) during the
+single environment's, VectorEnv(16)'s and its 16 worlds' as single environments' steps,
+each call timed on its own, and the
+ceiling it sets: the world steps/s per core if everything around those calls took no
+time, against the single environment's rate of the table above. Batching that keeps
+each world's MuJoCo calls (as bit-identical worlds must) cannot pass it.
 --profile: a cProfile of VectorEnv(16) steps, the top entries by own time.
 """
 
@@ -219,6 +226,56 @@ def rollout_check(task: str, worlds: int, steps: int, clock) -> None:
           f"from the one mj_getState can't hand back)")
 
 
+class _TimedMujoco:
+    """Replaces every `mujoco.mj_*` function with one that adds its thread CPU time to
+    `self.seconds` (the suite looks them up on the module at each call); restores them
+    on exit."""
+
+    def __enter__(self):
+        self.seconds, self._saved = 0.0, {}
+        for name in dir(mujoco):
+            fn = getattr(mujoco, name)
+            if name.startswith("mj_") and callable(fn):
+                self._saved[name] = fn
+                setattr(mujoco, name, self._timed(fn))
+        return self
+
+    def _timed(self, fn):
+        clock = time.thread_time
+
+        def timed(*args, **kwargs):
+            start = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds += clock() - start
+        return timed
+
+    def __exit__(self, *exc):
+        for name, fn in self._saved.items():
+            setattr(mujoco, name, fn)
+
+
+def mujoco_share(task: str, actions, single_rate: float, steps: int, repeats: int) -> None:
+    """MuJoCo's own time per world step in the single environment, VectorEnv(16) and the
+    same 16 worlds as single environments, and the steps/s ceiling it sets (see
+    --mujoco-share)."""
+    for name, variant in (("single", Single(task, actions, time.thread_time)),
+                          ("vector 16", Vector(task, actions, time.thread_time, 16)),
+                          ("singles 16", Singles(task, actions, time.thread_time, 16))):
+        variant.run(100)
+        per_step = []
+        for _ in range(repeats):
+            with _TimedMujoco() as timer:
+                variant.run(steps)
+            per_step.append(timer.seconds / (steps * variant.worlds))
+        inside = statistics.median(per_step)
+        ceiling = 1.0 / inside
+        print(f"{name}: MuJoCo's own calls {inside * 1e6:.1f} us per world step, "
+              f"{inside * single_rate:.0%} of the single environment's step; ceiling "
+              f"{ceiling:,.0f} world steps/s = {ceiling / single_rate:.2f}x single")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="five_goals")
@@ -229,13 +286,14 @@ def main() -> None:
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="cpu")
     parser.add_argument("--gym", action="store_true")
     parser.add_argument("--rollout", action="store_true")
+    parser.add_argument("--mujoco-share", action="store_true")
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
     clock = CLOCKS[args.clock]
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     biggest = max(args.sizes + ([16] if args.gym else []))
-    total = args.steps * args.repeats + 200
+    total = max(args.steps, 300) * args.repeats + 200  # --mujoco-share runs 300 a repeat
     actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(total, biggest, 5))
     variants = {"single": Single(args.task, actions, clock)}
     for b in args.sizes:
@@ -267,6 +325,9 @@ def main() -> None:
               f"{statistics.median(ratios[name]):>10.2f}")
     if args.rollout:
         rollout_check(args.task, 16, 200, clock)
+    if args.mujoco_share:
+        mujoco_share(args.task, actions, statistics.median(rates["single"]), 300,
+                     args.repeats)
     if args.profile:
         v = Vector(args.task, actions, clock, 16)
         v.run(100)
