@@ -29,12 +29,13 @@ one `mujoco.rollout.rollout` call for the B worlds (one thread), and whether the
 give the same bits over 50 control steps (rollout restarts every call from a state
 without the solver's warm start unless it is passed, and returns no warm start).
 --mujoco-share: the time spent inside MuJoCo's own calls (mj_step, the LIDAR's
-mj_multiRay, the avatars' mj_ray and mj_geomDistance, mj_kinematics, ...) during the
-single environment's, VectorEnv(16)'s and its 16 worlds' as single environments' steps,
-each call timed on its own, and the
-ceiling it sets: the world steps/s per core if everything around those calls took no
-time, against the single environment's rate of the table above. Batching that keeps
-each world's MuJoCo calls (as bit-identical worlds must) cannot pass it.
+mj_multiRay, the avatars' mj_ray and mj_geomDistance, mj_kinematics, ...) per world
+step, each call timed on its own, in the single environment, VectorEnv(16) and its 16
+worlds as single environments; its share of each one's step (timed without the
+wrappers just before); and the ceiling it sets: the world steps/s per core if
+everything around those calls took no time, against the single environment's rate of
+the table above. Batching that keeps each world's MuJoCo calls (as bit-identical worlds
+must) cannot pass it.
 --profile: a cProfile of VectorEnv(16) steps, the top entries by own time.
 """
 
@@ -264,16 +265,17 @@ def mujoco_share(task: str, actions, single_rate: float, steps: int, repeats: in
                           ("vector 16", Vector(task, actions, time.thread_time, 16)),
                           ("singles 16", Singles(task, actions, time.thread_time, 16))):
         variant.run(100)
-        per_step = []
+        inside, whole = [], []
         for _ in range(repeats):
+            whole.append(variant.run(steps) / (steps * variant.worlds))
             with _TimedMujoco() as timer:
                 variant.run(steps)
-            per_step.append(timer.seconds / (steps * variant.worlds))
-        inside = statistics.median(per_step)
+            inside.append(timer.seconds / (steps * variant.worlds))
+        inside, whole = statistics.median(inside), statistics.median(whole)
         ceiling = 1.0 / inside
-        print(f"{name}: MuJoCo's own calls {inside * 1e6:.1f} us per world step, "
-              f"{inside * single_rate:.0%} of the single environment's step; ceiling "
-              f"{ceiling:,.0f} world steps/s = {ceiling / single_rate:.2f}x single")
+        print(f"{name}: MuJoCo's own calls {inside * 1e6:.1f} us per world step, {inside / whole:.0%} "
+              f"of its step ({whole * 1e6:.1f} us); ceiling {ceiling:,.0f} world steps/s = "
+              f"{ceiling / single_rate:.2f}x single")
 
 
 def main() -> None:
@@ -293,7 +295,7 @@ def main() -> None:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     biggest = max(args.sizes + ([16] if args.gym else []))
-    total = max(args.steps, 300) * args.repeats + 200  # --mujoco-share runs 300 a repeat
+    total = max(args.steps, 600) * args.repeats + 200  # --mujoco-share: 2 x 300 a repeat
     actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(total, biggest, 5))
     variants = {"single": Single(args.task, actions, clock)}
     for b in args.sizes:

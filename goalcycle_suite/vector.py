@@ -26,7 +26,7 @@ co-player's controller, scoring, the AVATAR sensor, the LIDAR) runs through that
 world's own task, the code a single environment runs, so that the worlds cannot drift
 from it. benchmarks/vector_speed.py measures it (--mujoco-share): MuJoCo's own calls
 (mj_step, the LIDAR's casts, the avatars' ray and distance queries) are about half of a
-world's step, so even with nothing around them 16 worlds would run at only about 2x a
+world's step, so even with nothing around them 16 worlds would run at under 2x a
 single environment's steps/s per core; the other half is each world's task, bot and
 avatars in Python. MuJoCo's `rollout` module is slower here and returns no solver warm
 start, so it cannot step these worlds a control step at a time bit for bit.
