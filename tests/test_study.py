@@ -175,9 +175,12 @@ def test_a_trial_is_played_and_recorded(client):
         goal = next(e for e in trial["world"]["entities"] if e["id"] == "goal_0")
         assert goal["spheres"][0]["color"]["a"] < 1  # translucent, as on /world
         start = np.array(trial["state"]["players"][0]["p"])
-        ws.send_json({"type": "keys", "keys": ["w"]})
+        ws.send_json({"type": "keys", "keys": ["w"]})  # before the start: dropped
         ws.send_json({"type": "start"})
-        seen = receive_until(ws, "trial_end")
+        first = ws.receive_json()
+        assert first["type"] == "state" and first["step"] == 1
+        ws.send_json({"type": "keys", "keys": ["w"]})
+        seen = [first] + receive_until(ws, "trial_end")
         states = [m for m in seen if m["type"] == "state"]
         assert len(states) == 45 and states[-1]["steps_left"] == 0
         assert np.linalg.norm(np.array(states[-1]["players"][0]["p"]) - start) > 1.0
@@ -190,7 +193,14 @@ def test_a_trial_is_played_and_recorded(client):
     meta = trajectory.metadata
     assert (meta["participant_id"], meta["study"], meta["trial"], meta["probe"]) == \
         (creds["participant"], "unit", "solo", SOLO)
-    np.testing.assert_array_equal(trajectory.actions[:, 0], 1.0)  # W held: forward
+    # the trial starts from no key held (the W sent before its start is dropped), then
+    # W is held from the step after the first state to the end
+    forward = trajectory.actions[:, 0]
+    assert forward[0] == 0.0 and set(np.unique(forward)) == {0.0, 1.0}
+    held = int(np.argmax(forward == 1.0))
+    assert 1 <= held <= 10
+    np.testing.assert_array_equal(forward[held:], 1.0)
+    np.testing.assert_array_equal(trajectory.actions[:, 1:], 0.0)
     # the world the page drew is the recorded world
     np.testing.assert_allclose(
         [s["pose"]["position"].get("x", 0.0) for e in trial["world"]["entities"]

@@ -5,6 +5,9 @@
     title = "GoalCycle3D"            # the page's heading (default: the name)
     consent = '''...'''              # shown before the first trial; the participant agrees
     instructions = '''...'''         # shown with the consent, and before each trial
+    max_playing = 16                 # worlds built or playing at once (default
+                                     # DEFAULT_MAX_PLAYING); the others wait their turn
+    out = "runs/study"               # the output folder (serve's --out overrides it)
 
     [[trials]]
     name = "solo_probe"              # unique within the study; names the trial's MCAP file
@@ -20,7 +23,8 @@
     agent = "agent_mpo:load_actor"   # agent: module:function returning an actor (default)
     instructions = "..."             # optional text shown before this trial
 
-Relative paths (`recording`, `checkpoint`) are relative to the study file's folder.
+Relative paths in the file (`out`, `recording`, `checkpoint`) are relative to the study
+file's folder; paths on the command line (`--out`) to the current folder.
 Unknown keys are errors, so a misspelt field never silently falls back to a default.
 """
 
@@ -41,6 +45,11 @@ COPLAYERS = ("none", "bot", "replay", "agent")
 DEFAULT_AGENT = "agent_mpo:load_actor"
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 MAX_LENGTH = 30 * 60 * 30  # half an hour of control steps
+# Worlds built or playing at once. On the project's 2-core machine, shared with a
+# training run, 16 participants met the 10 ms p99 lateness target while 60 did not (p99
+# 96 ms; docs/studies.md has the figures); the rest wait their turn.
+DEFAULT_MAX_PLAYING = 16
+MAX_PLAYING_LIMIT = 1024
 
 
 class StudyError(ValueError):
@@ -77,6 +86,13 @@ class Trial:
         key = f"{study}/{participant}/{index}/{self.name}".encode()
         return seeds.HELD_OUT_SEED_MIN + zlib.crc32(key) % len(seeds.HELD_OUT_SEEDS)
 
+    @property
+    def kind(self) -> tuple:
+        """What decides the code a trial's world runs (and so which numba kernels it
+        compiles): everything but its name, length, seed and text."""
+        return (self.task, self.probe, self.coplayer, self.dropout, self.recording,
+                self.checkpoint, self.agent if self.coplayer == "agent" else None)
+
     def public(self) -> dict:
         """What the participant's page is told about the trial."""
         return {"name": self.name, "world": self.world, "coplayer": self.coplayer,
@@ -92,6 +108,8 @@ class Study:
     consent: str = ""
     instructions: str = ""
     path: str | None = None
+    max_playing: int = DEFAULT_MAX_PLAYING
+    out: str | None = None
 
     @property
     def has_agent(self) -> bool:
@@ -103,7 +121,8 @@ class Study:
                 "trials": [t.public() for t in self.trials]}
 
 
-_STUDY_KEYS = {"name", "title", "consent", "instructions"}
+_STUDY_KEYS = {"name", "title", "consent", "instructions", "max_playing", "out"}
+_STUDY_TEXT = ("name", "title", "consent", "instructions", "out")
 _TRIAL_KEYS = {f.name for f in dataclasses.fields(Trial)}
 
 
@@ -203,7 +222,7 @@ def parse_study(data: dict, base: Path | None = None, path: str | None = None) -
     if not isinstance(head, dict):
         raise StudyError("study file: a [study] table with name = ... is required")
     _check_unknown("[study]", head, _STUDY_KEYS)
-    for key in _STUDY_KEYS & set(head):
+    for key in set(_STUDY_TEXT) & set(head):
         _string("[study]", key, head[key])
     name = head.get("name")
     if name is None or not NAME.match(name):
@@ -216,9 +235,20 @@ def parse_study(data: dict, base: Path | None = None, path: str | None = None) -
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise StudyError(f"study file: trial names must be unique; repeated: {duplicates}")
+    max_playing = head.get("max_playing", DEFAULT_MAX_PLAYING)
+    if isinstance(max_playing, bool) or not isinstance(max_playing, int) or \
+            not 1 <= max_playing <= MAX_PLAYING_LIMIT:
+        raise StudyError(f"[study]: max_playing {max_playing!r} must be a whole number of "
+                         f"worlds in [1, {MAX_PLAYING_LIMIT}] (default {DEFAULT_MAX_PLAYING}"
+                         ", what the project's 2-core machine holds)")
+    out = head.get("out")
+    if out is not None:
+        if not out.strip():
+            raise StudyError("[study]: out must be a folder, not an empty string")
+        out = _resolve(base, out)
     return Study(name=name, trials=parsed, title=head.get("title", ""),
                  consent=head.get("consent", ""), instructions=head.get("instructions", ""),
-                 path=path)
+                 path=path, max_playing=max_playing, out=out)
 
 
 def load_study(path) -> Study:
@@ -229,4 +259,14 @@ def load_study(path) -> Study:
             data = tomllib.load(f)
     except tomllib.TOMLDecodeError as error:
         raise StudyError(f"{path}: not valid TOML: {error}") from None
+    except FileNotFoundError:
+        raise StudyError(f"study file {os.fspath(path)!r} does not exist (looked in "
+                         f"{os.fspath(path.resolve().parent)}); give the path of a TOML "
+                         "study file such as studies/example.toml") from None
+    except IsADirectoryError:
+        raise StudyError(f"study file {os.fspath(path)!r} is a folder; give the path of "
+                         "a TOML study file such as studies/example.toml") from None
+    except OSError as error:
+        raise StudyError(f"study file {os.fspath(path)!r} cannot be read: "
+                         f"{error.strerror or error}") from None
     return parse_study(data, base=path.resolve().parent, path=os.fspath(path))
