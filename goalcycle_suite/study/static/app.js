@@ -219,6 +219,13 @@ window.addEventListener("keyup", (event) => {
 });
 window.addEventListener("blur", () => { if (held.size) { held.clear(); sendKeys(); } });
 
+// Every round starts from no key held, and the server is told so whenever the page lets
+// go of its keys (the server also drops keys sent outside a round).
+function releaseKeys() {
+  held.clear();
+  sendKeys();
+}
+
 // ---- the session ---------------------------------------------------------------------
 
 function overlay(title, text, button) {
@@ -230,6 +237,7 @@ function overlay(title, text, button) {
 
 function start() {
   if (study.phase !== "ready" || !socket) return;
+  held.clear();
   study.phase = "playing";
   $("overlay").hidden = true;
   canvas.focus();
@@ -259,6 +267,16 @@ function onMessage(m) {
     case "welcome":
       study.count = m.count;
       break;
+    case "waiting":
+      study.phase = "waiting";
+      study.waiting = m;
+      overlay(`Round ${m.index + 1} of ${m.count}`,
+              `Every place is taken just now (${m.capacity} people are playing). ` +
+              (m.position > 1 ? `${m.position - 1} ${m.position === 2 ? "person is" : "people are"} ` +
+               "ahead of you. " : "You are next. ") +
+              "Please keep this page open: your round starts by itself when a place frees up.",
+              false);
+      break;
     case "loading":
       study.phase = "loading";
       overlay(`Round ${m.index + 1} of ${m.count}`, "Loading the world...", false);
@@ -283,7 +301,7 @@ function onMessage(m) {
       break;
     case "trial_end":
       study.phase = "between";
-      held.clear();
+      releaseKeys();
       overlay(`Round ${m.index + 1} done`, `Your score: ${m.score}` +
               (m.next ? "\n\nThe next round is loading..." : ""), false);
       break;
@@ -309,15 +327,61 @@ function onMessage(m) {
 
 function storageKey() { return `goalcycle_study:${study.info.name}`; }
 
+// A participant record as the server gives it; anything else (an error's JSON, a
+// record edited by hand) is never stored or used.
+function validParticipant(record) {
+  return record !== null && typeof record === "object" &&
+    typeof record.participant === "string" && /^p[0-9]{4,8}$/.test(record.participant) &&
+    typeof record.key === "string" && /^[A-Za-z0-9_-]{8,64}$/.test(record.key) &&
+    Object.keys(record).length === 2;
+}
+
+function savedParticipant() {
+  let record = null;
+  try { record = JSON.parse(localStorage.getItem(storageKey())); } catch (e) { record = null; }
+  if (validParticipant(record)) return record;
+  localStorage.removeItem(storageKey());
+  return null;
+}
+
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+// Sign-up, retried by itself while the server is busy (HTTP 429, with Retry-After) or
+// cannot be reached; the participant is told to wait.
+async function signUp() {
+  for (let attempt = 0; ; attempt++) {
+    let wait = Math.min(2 ** attempt, 10);
+    try {
+      const r = await fetch("/api/participants", { method: "POST" });
+      let body = null;
+      try { body = await r.json(); } catch (e) { body = null; }
+      if (r.ok && validParticipant(body)) return body;
+      if (r.status === 429) {
+        const after = Number(r.headers.get("Retry-After") || (body && body.retry_after));
+        if (after > 0) wait = Math.min(Math.max(after, 1), 30);
+        $("consent-status").textContent = "Many people are joining at once: please wait, " +
+          `this page tries again by itself in ${wait} s...`;
+      } else {
+        $("consent-status").textContent = "The study server did not accept the sign-up (" +
+          ((body && body.detail) || `HTTP ${r.status}`) + `): trying again in ${wait} s...`;
+      }
+    } catch (e) {
+      $("consent-status").textContent = `The study server cannot be reached: trying again in ${wait} s...`;
+    }
+    study.signupRetries = attempt + 1;
+    await sleep(wait * 1000 + Math.random() * 500);
+  }
+}
+
 async function main() {
   const response = await fetch("/api/study");
   study.info = await response.json();
   document.title = study.info.title;
   $("title").textContent = study.info.title;
   requestAnimationFrame(frame);
-  const saved = localStorage.getItem(storageKey());
+  const saved = savedParticipant();
   if (saved) {
-    study.participant = JSON.parse(saved);
+    study.participant = saved;
     $("game").hidden = false;
     connect();
     return;
@@ -328,9 +392,11 @@ async function main() {
   study.phase = "consent";
   $("agree").addEventListener("click", async () => {
     $("agree").disabled = true;
-    const r = await fetch("/api/participants", { method: "POST" });
-    study.participant = await r.json();
+    study.phase = "signing_up";
+    $("consent-status").textContent = "Signing up...";
+    study.participant = await signUp();
     localStorage.setItem(storageKey(), JSON.stringify(study.participant));
+    $("consent-status").textContent = "";
     $("consent").hidden = true;
     $("game").hidden = false;
     connect();
