@@ -61,10 +61,26 @@ def coplayer_in_lidar(observation) -> bool:
 
 
 def load_training_env(config: MPOConfig, assignment: Assignment):
-    """The suite's task for one parameter set."""
+    """The suite's task for one parameter set, with the privileged goal readings when
+    the configuration trains on them and the set's shaping when it has one."""
     from goalcycle_suite import suite
-    return suite.load("goalcycle", config.task, task_kwargs={
+    env = suite.load("goalcycle", config.task, task_kwargs={
         "random": assignment.world_seed, **assignment.task_kwargs})
+    return with_training_signals(env, config, assignment)
+
+
+def with_training_signals(env, config: MPOConfig, assignment: Assignment):
+    """`env` with the PRIVILEGED goal readings (wrappers.GoalSensor) when the config's
+    next-goal head or shaping needs them, and the set's shaping (agent_mpo.shaping) when
+    assignment.shaping_scale > 0; `env` itself otherwise."""
+    if not config.privileged_goal_signals:
+        return env
+    from goalcycle_suite.wrappers import GoalSensor
+    env = GoalSensor(env)
+    if assignment.shaping_scale > 0:
+        from agent_mpo.shaping import ShapedTowardsNextGoal
+        env = ShapedTowardsNextGoal(env, assignment.shaping_scale, config.discount)
+    return env
 
 
 class TrainingWorld:

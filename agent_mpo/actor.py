@@ -17,12 +17,14 @@ learner's unroll and the policy head, for the LSTM and the MLP core.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Callable
 
 import numpy as np
 
 from agent_mpo.networks import Networks, Params
 from agent_mpo.replay import SequenceAdder
+from agent_mpo.shaping import SHAPING_BONUS
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _LAYER_NORM_EPSILON = 1e-6  # flax.linen.LayerNorm's default, as in the encoder
@@ -118,6 +120,8 @@ class Actor:
     decision sees as the previous reward is the sum of the rewards since the last
     decision (the environment's own at action_repeat 1); what it stores as its reward is
     their sum discounted per environment step, and the learner discounts per decision.
+    A training world's "shaping_bonus" observation (agent_mpo.shaping) is added to the
+    stored reward only.
     """
 
     def __init__(self, networks: Networks, variables: Callable[[], Params] | Params,
@@ -199,7 +203,13 @@ class Actor:
 
     def observe(self, action, next_timestep) -> None:
         reward = float(next_timestep.reward or 0.0)
-        self._window_return += self._discount ** (self._held - 1) * reward
+        # A PRIVILEGED shaping bonus (agent_mpo.shaping) enters the stored return only,
+        # never the previous-reward input.
+        observation = next_timestep.observation
+        bonus = (observation.get(SHAPING_BONUS)
+                 if self._adder is not None and isinstance(observation, Mapping) else None)
+        stored = reward if bonus is None else reward + float(bonus)
+        self._window_return += self._discount ** (self._held - 1) * stored
         self._window_reward += reward
         last = next_timestep.last()
         if self._adder is None or self._pending is None or not (last or self._held == self._repeat):

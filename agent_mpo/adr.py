@@ -42,6 +42,9 @@ class Assignment:
     task_kwargs: dict[str, Any]        # TaskParams fields (without "random")
     boundary: tuple[str, str] | None   # (parameter, "low"|"high") when boundary-sampled
     episodes: int
+    # PRIVILEGED training shaping's reward per metre for this set's episodes (0: none;
+    # agent_mpo.shaping); never in its training-CT episodes.
+    shaping_scale: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -72,7 +75,9 @@ class Orchestrator:
         # whatever the order in which workers ask.
         return np.random.default_rng([self._seed, index, 0xAD2])
 
-    def next_assignment(self) -> Assignment:
+    def next_assignment(self, env_steps: int = 0) -> Assignment:
+        """The next parameter set; `env_steps` (the run's environment steps so far) sets
+        its shaping (config.shaping_scale_at)."""
         index = self.issued
         self.issued += 1
         rng = self._rng(index)
@@ -87,7 +92,16 @@ class Orchestrator:
         else:
             values = {}
         kwargs = {**self.config.task_kwargs(), **curriculum.task_kwargs(values)}
-        return Assignment(index, world_seed, kwargs, boundary, self.config.episodes_per_task)
+        if self.config.solo_practice_share > 0:
+            # Its own stream, so that sets without solo practice are drawn as before.
+            solo = np.random.default_rng([self._seed, index, 0x5010])
+            if solo.random() < self.config.solo_practice_share:
+                kwargs["coplayer"] = "none"
+                kwargs.pop("coplayer_roles", None)
+                if self.config.solo_practice_goals:
+                    kwargs["num_goals"] = self.config.solo_practice_goals
+        return Assignment(index, world_seed, kwargs, boundary, self.config.episodes_per_task,
+                          shaping_scale=self.config.shaping_scale_at(env_steps))
 
     # ---- training CT --------------------------------------------------------------------
 

@@ -50,11 +50,21 @@ def _digest(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _unflatten(template, arrays: dict[str, np.ndarray], path: str):
+# Heads a configuration may add to its source's networks (config.next_goal_weight):
+# a warm start takes their parameters and optimiser moments from a fresh state.
+ADDED_HEADS = ("['next_goal']",)
+
+
+def _unflatten(template, arrays: dict[str, np.ndarray], path: str, fresh=None):
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    fresh_arrays = None if fresh is None else _flatten(fresh)
     values = []
     for key_path, leaf in leaves:
         key = jax.tree_util.keystr(key_path)
+        if key not in arrays and fresh_arrays is not None and any(
+                head in key for head in ADDED_HEADS):
+            values.append(fresh_arrays[key])
+            continue
         if key not in arrays:
             raise CheckpointError(f"{path}: missing array {key} (a different configuration?)")
         value = arrays[key]
@@ -107,8 +117,11 @@ def read_metadata(path: str) -> dict[str, Any]:
         raise CheckpointError(f"{path}: unreadable checkpoint metadata ({e!r})") from e
 
 
-def load(path: str, template):
-    """(state shaped like `template`, config, counters) from one checkpoint file."""
+def load(path: str, template, fresh=None):
+    """(state shaped like `template`, config, counters) from one checkpoint file.
+
+    `fresh`: a whole state shaped like `template` whose arrays stand in for those of
+    heads the file's networks lack (ADDED_HEADS: a warm start that adds one)."""
     meta = read_metadata(path)
     try:
         arrays = load_file(path)
@@ -117,14 +130,14 @@ def load(path: str, template):
     if meta["sha256"] is not None and _digest(arrays) != meta["sha256"]:
         raise CheckpointError(f"{path}: corrupt checkpoint (the arrays do not match the "
                               "SHA-256 digest written with them)")
-    return _unflatten(template, arrays, path), meta["config"], meta["counters"]
+    return _unflatten(template, arrays, path, fresh), meta["config"], meta["counters"]
 
 
-def load_latest(directory: str, template):
+def load_latest(directory: str, template, fresh=None):
     """The newest readable checkpoint in `directory`, falling back past bad ones; None if none."""
     for path in reversed(list_checkpoints(directory)):
         try:
-            return (path,) + load(path, template)
+            return (path,) + load(path, template, fresh)
         except CheckpointError as e:
             logging.warning("skipping checkpoint: %s", e)
     return None
@@ -140,7 +153,7 @@ def latest_metadata(directory: str) -> dict[str, Any] | None:
     return None
 
 
-def restore(logdir: str, template, warm_start: str | None = None):
+def restore(logdir: str, template, warm_start: str | None = None, fresh=None):
     """Where a run starts: (state or None, counters, orchestrator state or None, source).
 
     A logdir holding a good checkpoint resumes from it (warm_start is then ignored). Else,
@@ -148,7 +161,9 @@ def restore(logdir: str, template, warm_start: str | None = None):
     checkpoint's learner state and counters, so its steps count the experience behind
     them, with a fresh orchestrator; the template's shapes must match (CheckpointError
     names the array otherwise) and logdir/WARM_START records the source. Else (None,
-    zero counters, None, None): a fresh start. `source` is the checkpoint file used."""
+    zero counters, None, None): a fresh start. `source` is the checkpoint file used.
+    `fresh()` (optional) gives a freshly initialised state: a warm start whose networks
+    add a head (ADDED_HEADS) takes that head's arrays from it."""
     counters = {"env_steps": 0, "episodes": 0, "ct_steps": 0}
     restored = load_latest(logdir, template)
     if restored is not None:
@@ -161,17 +176,18 @@ def restore(logdir: str, template, warm_start: str | None = None):
         return state, counters, orchestrator_state, path
     if warm_start is None:
         return None, counters, None, None
+    initial = None if fresh is None else fresh()
     if os.path.isdir(warm_start):
-        loaded = load_latest(warm_start, template)
+        loaded = load_latest(warm_start, template, initial)
         if loaded is None:
             found = list_checkpoints(warm_start)
             if found:
-                load(found[-1], template)  # raises, naming why the newest does not fit
+                load(found[-1], template, initial)  # raises, naming why the newest does not fit
             raise CheckpointError(f"--warm-start {warm_start}: no readable checkpoint there")
         path, state, config, saved = loaded
     elif os.path.isfile(warm_start):
         path = warm_start
-        state, config, saved = load(path, template)
+        state, config, saved = load(path, template, initial)
     else:
         raise CheckpointError(f"--warm-start {warm_start!r}: no such file or folder; expected "
                               "an agent checkpoint file or a training logdir")

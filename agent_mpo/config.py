@@ -110,6 +110,27 @@ class MPOConfig:
     adr_thresholds: tuple[float, float] = (0.75, 0.85)  # th_L, th_H
     adr_update_every: int = 4               # parameter sets between boundary updates
 
+    # Training signals for memory, each off (0) in every preset; docs/training.md, "The
+    # agent remembers". PRIVILEGED: the next-goal head's target and the shaping read the
+    # game's hidden order (wrappers.GoalSensor); neither is ever a network input, and
+    # neither reaches an evaluation or the training-CT episodes.
+    # The next-goal head: beside the attention head, an MLP of the belief regressing the
+    # egocentric position of the goal that pays next (/ next_goal_scale), L1, masked until
+    # the direction is fixed; its loss is weighted next_goal_weight.
+    next_goal_weight: float = 0.0
+    next_goal_scale: float = 16.0   # metres
+    # Potential-based shaping towards the nearest goal that pays, once no co-player is
+    # visible: F = k (gamma phi(s') - phi(s)), phi = -(that distance), k = shaping_scale
+    # per metre until env step shaping_fade_start, then linearly to 0 at shaping_fade_end
+    # (0: no fade). Added to the stored return only, never to the previous-reward input.
+    shaping_scale: float = 0.0
+    shaping_fade_start: int = 0
+    shaping_fade_end: int = 0
+    # Solo practice: this share of parameter sets has no co-player (navigation alone),
+    # in games of solo_practice_goals goals (0: the task's own).
+    solo_practice_share: float = 0.0
+    solo_practice_goals: int = 0
+
     # Task used by run.py unless --task says otherwise.
     task: str = "four_goals"
     task_overrides: tuple[tuple[str, Any], ...] = (
@@ -136,6 +157,20 @@ class MPOConfig:
         if self.action_penalty_epsilon < 0 or self.action_penalty_bound <= 0:
             raise ValueError(f"action_penalty_epsilon={self.action_penalty_epsilon!r} must be "
                              f">= 0 and action_penalty_bound={self.action_penalty_bound!r} > 0")
+        for name in ("next_goal_weight", "shaping_scale"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0 (0: off)")
+        if not self.next_goal_scale > 0:
+            raise ValueError(f"next_goal_scale={self.next_goal_scale!r} must be > 0 (metres)")
+        if self.shaping_fade_start < 0 or (self.shaping_fade_end != 0 and
+                                           self.shaping_fade_end <= self.shaping_fade_start):
+            raise ValueError(f"shaping_fade_start={self.shaping_fade_start!r} must be >= 0 and "
+                             f"shaping_fade_end={self.shaping_fade_end!r} 0 (no fade) or after it")
+        if not 0.0 <= self.solo_practice_share <= 1.0:
+            raise ValueError(f"solo_practice_share={self.solo_practice_share!r} must lie in [0, 1]")
+        if self.solo_practice_goals != 0 and not 2 <= self.solo_practice_goals <= 8:
+            raise ValueError(f"solo_practice_goals={self.solo_practice_goals!r} must be 0 (the "
+                             "task's own) or in [2, 8]")
         if self.unroll_length < 2:
             raise ValueError(f"unroll_length={self.unroll_length} must be >= 2 (Retrace needs a next step)")
 
@@ -178,6 +213,19 @@ class MPOConfig:
     def sequence_length(self) -> int:
         """Steps per replayed sequence: the burn-in, then the steps trained on."""
         return self.burn_in + self.unroll_length
+
+    def shaping_scale_at(self, env_steps: int) -> float:
+        """The shaping's reward per metre at `env_steps` (the run's environment steps)."""
+        if self.shaping_fade_end == 0 or env_steps <= self.shaping_fade_start:
+            return self.shaping_scale
+        remaining = (self.shaping_fade_end - env_steps) / (self.shaping_fade_end
+                                                           - self.shaping_fade_start)
+        return self.shaping_scale * min(max(remaining, 0.0), 1.0)
+
+    @property
+    def privileged_goal_signals(self) -> bool:
+        """Whether training reads the game's hidden order (the next-goal head or shaping)."""
+        return self.next_goal_weight > 0 or self.shaping_scale > 0
 
     @property
     def decision_discount(self) -> float:
@@ -239,12 +287,13 @@ PRESETS: dict[str, MPOConfig] = {
 # What a resumed run may change (`run.py --set` on an existing logdir): how the learner
 # samples, unrolls and paces itself, and how hard the action penalty pulls
 # (action_penalty_epsilon, while it stays on: its dual is in a checkpoint only when it is
-# on). None of them shapes what a checkpoint holds (the parameters, the optimiser and
+# on), and the training tasks' shaping and solo practice. None of them shapes what a checkpoint holds (the parameters, the optimiser and
 # dual states); everything else is fixed by the first run.
 RESUME_CHANGEABLE = frozenset({
     "unroll_length", "burn_in", "batch_size", "samples_per_insert", "replay_capacity",
     "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period",
-    "action_penalty_epsilon"})
+    "action_penalty_epsilon", "shaping_scale", "shaping_fade_start", "shaping_fade_end",
+    "solo_practice_share", "solo_practice_goals"})
 
 
 # The file in a logdir where run.py records a resumed run's changes (one JSON line each).

@@ -243,9 +243,13 @@ class OrchestratorActor:
         if state is not None:
             self._orchestrator.load_state_dict(state)
         self._moved: list[dict] = []
+        self._env_steps = 0   # the driver's count, for each set's shaping
 
     def next_assignment(self):
-        return self._orchestrator.next_assignment()
+        return self._orchestrator.next_assignment(self._env_steps)
+
+    def set_env_steps(self, env_steps: int) -> None:
+        self._env_steps = int(env_steps)
 
     def report(self, assignment, ct) -> dict:
         moved = self._orchestrator.report(assignment, ct)
@@ -486,8 +490,11 @@ def _load(config: MPOConfig, logdir: str, seed: int, warm_start: str | None = No
     from agent_mpo.learner import init_state
     from agent_mpo.networks import Networks
     networks = Networks(config, action_dim=5)
-    template = jax.eval_shape(lambda k: init_state(networks, k), jax.random.PRNGKey(seed))
-    state, counters, orchestrator_state, _ = checkpoint.restore(logdir, template, warm_start)
+    key = jax.random.PRNGKey(seed)
+    template = jax.eval_shape(lambda k: init_state(networks, k), key)
+    fresh = lambda: jax.device_get(jax.jit(init_state, static_argnums=0)(networks, key))
+    state, counters, orchestrator_state, _ = checkpoint.restore(logdir, template, warm_start,
+                                                                fresh=fresh)
     return counters, state, orchestrator_state
 
 
@@ -627,6 +634,7 @@ def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
             progress.add(result)
 
         if polls is None:
+            cluster.orchestrator.set_env_steps.remote(counters["env_steps"])
             polls = [cluster.learner.status.remote(), cluster.orchestrator.poll.remote()]
         elif len(ray.wait(polls, num_returns=2, timeout=0)[0]) == 2:
             status, (orchestrator, new_moves) = ray.get(polls)  # raises if the learner failed

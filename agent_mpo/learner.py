@@ -9,7 +9,9 @@ One `step()` samples a batch of sequences and runs one jit-compiled update:
      with decoupled mean/stddev KL constraints (actor optimiser: torso, policy head and
      attention head), dual losses for the temperature and KL multipliers;
   5. the attention loss: L1 between the attention head's prediction and the AVATAR
-     reading / attention_scale, masked where no co-player is visible, weight 10;
+     reading / attention_scale, masked where no co-player is visible, weight 10 (and,
+     with config.next_goal_weight > 0, the same loss for the next-goal head's
+     prediction of the PRIVILEGED next goal, masked until its direction is fixed);
   6. every `target_update_period` steps the target networks take the online weights.
 `make_loss` arranges the computation for speed (flattened heads, the fused LSTM unroll,
 the chunked N-sample critic, no backward pass through the target networks); the plain
@@ -142,11 +144,22 @@ def make_loss(networks: Networks):
                                               batch["avatar_visible"])
         else:
             attention = jnp.zeros(())
-        w_policy, w_critic, w_attention = loss_weights
+        w_policy, w_critic, w_attention = loss_weights[:3]
         total = (w_policy * policy_loss + w_critic * critic_loss
                  + w_attention * config.attention_weight * attention)
+        extra = {}
+        if config.next_goal_weight > 0:
+            # PRIVILEGED: the goal that pays next (wrappers.GoalSensor), masked until the
+            # direction is fixed; the same masked L1 as the attention loss.
+            predicted = unflat(networks.next_goal(params, beliefs))
+            next_goal = losses.attention_loss(
+                predicted, batch["next_goal"] / config.next_goal_scale, batch["next_goal_known"])
+            w_next_goal = loss_weights[3] if len(loss_weights) > 3 else 1.0
+            total = total + w_next_goal * config.next_goal_weight * next_goal
+            extra = {"next_goal_loss": next_goal,
+                     "next_goal_known": jnp.mean(batch["next_goal_known"])}
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss,
-                   "attention_loss": attention, "q_mean": q_online.mean(),
+                   "attention_loss": attention, **extra, "q_mean": q_online.mean(),
                    "target_mean": targets.mean(), **mpo_stats,
                    **learning_signal(online_mean, samples, sampled_q, q_online[:-1], targets,
                                      critic_mask, batch["lidar"])}
@@ -185,8 +198,11 @@ def make_gradient_norms(networks: Networks):
     def norms(state: TrainingState, batch, carry):
         _, key = jax.random.split(state.key)
         out = {}
-        for name, weights in (("policy", (1.0, 0.0, 0.0)), ("critic", (0.0, 1.0, 0.0)),
-                              ("attention", (0.0, 0.0, 1.0))):
+        losses_alone = [("policy", (1.0, 0.0, 0.0, 0.0)), ("critic", (0.0, 1.0, 0.0, 0.0)),
+                        ("attention", (0.0, 0.0, 1.0, 0.0))]
+        if networks.config.next_goal_weight > 0:
+            losses_alone.append(("next_goal", (0.0, 0.0, 0.0, 1.0)))
+        for name, weights in losses_alone:
             (g_actor, g_critic), _ = grad_fn(_actor_part(state.params), state.params["critic"],
                                              state.duals, state.target_params, batch, carry,
                                              key, weights)

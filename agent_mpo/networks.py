@@ -9,7 +9,9 @@
 
 Flax linen rather than Haiku: it is maintained, and its init/apply functions keep the
 parameters a plain tree, which the target networks, the optimisers' partition and the
-checkpoints all use as is. Parameter tree: {"torso", "policy", "critic", "attention"}.
+checkpoints all use as is. Parameter tree: {"torso", "policy", "critic", "attention"},
+and "next_goal" with config.next_goal_weight > 0 (belief --> MLP 32, 64 --> the next
+goal's egocentric position / next_goal_scale: a PRIVILEGED target, never an input).
 The paper's critic optimiser is "applied only to the critic network" and its actor
 optimiser to "policy, encoder, RNN and attention loss networks": the critic's loss also
 trains the shared encoder and LSTM, with the actor's optimiser. (Cutting that gradient
@@ -267,6 +269,20 @@ class AttentionHead(nn.Module):
         return nn.Dense(3)(x)
 
 
+class NextGoalHead(nn.Module):
+    """belief -> the egocentric position of the goal that pays next / next_goal_scale
+    (config.next_goal_weight > 0 only): a PRIVILEGED auxiliary target, never an input."""
+
+    config: MPOConfig
+
+    @nn.compact
+    def __call__(self, belief):
+        x = belief
+        for size in self.config.attention_sizes:
+            x = nn.relu(nn.Dense(size)(x))
+        return nn.Dense(3)(x)
+
+
 @dataclasses.dataclass(frozen=True)
 class Networks:
     """The agent's functions; every one is pure in `params`."""
@@ -286,12 +302,17 @@ class Networks:
         reward = jnp.zeros((1,))
         belief = jnp.zeros((1, c.core_size))
         action = jnp.zeros((1, self.action_dim))
-        return {
+        params = {
             "torso": self._torso.init(k1, carry, lidar, reward)["params"],
             "policy": PolicyHead(c, self.action_dim).init(k2, belief)["params"],
             "critic": CriticHead(c).init(k3, belief, action)["params"],
             "attention": AttentionHead(c).init(k4, belief, action)["params"],
         }
+        if c.next_goal_weight > 0:
+            # Its own key, folded from the first: the other heads start as without it.
+            params["next_goal"] = NextGoalHead(c).init(jax.random.fold_in(key, 0x6E67),
+                                                       belief)["params"]
+        return params
 
     def initial_state(self, batch: int) -> Carry:
         zeros = jnp.zeros((batch, self.config.core_size))
@@ -361,6 +382,9 @@ class Networks:
                         (projected, actions))                          # (chunks, N, per_chunk)
         q = q.transpose(1, 0, 2).reshape(n, chunks * per_chunk)[:, :states]
         return q.reshape((n,) + lead)
+
+    def next_goal(self, params: Params, belief):
+        return NextGoalHead(self.config).apply({"params": params["next_goal"]}, belief)
 
     def attention(self, params: Params, belief, embedded_action):
         return AttentionHead(self.config).apply({"params": params["attention"]}, belief,

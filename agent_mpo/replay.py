@@ -25,6 +25,9 @@ FIELDS = {
     "prev_reward": ((), np.float32),
     "avatar": ((3,), np.float32),
     "avatar_visible": ((), np.float32),
+    # PRIVILEGED next-goal target (wrappers.GoalSensor; zeros when a world has none).
+    "next_goal": ((3,), np.float32),
+    "next_goal_known": ((), np.float32),
     "is_first": ((), np.bool_),
     "action": ((5,), np.float32),          # the pre-tanh Gaussian sample u
     "behaviour_log_prob": ((), np.float32),
@@ -32,6 +35,9 @@ FIELDS = {
     "discount": ((), np.float32),          # 0 where the episode ended, else 1
     "acted": ((), np.bool_),               # False: a time-limit bootstrap step, no action
 }
+
+
+_NO_NEXT_GOAL = np.zeros(3, np.float32)
 
 
 class SequenceReplay:
@@ -96,6 +102,8 @@ class SequenceAdder:
         self._steps.append({
             "lidar": observation["lidar"], "prev_reward": observation["prev_reward"],
             "avatar": observation["avatar"], "avatar_visible": observation["avatar_visible"],
+            "next_goal": observation.get("next_goal", _NO_NEXT_GOAL),
+            "next_goal_known": observation.get("next_goal_known", 0.0),
             "is_first": is_first, "action": action, "behaviour_log_prob": behaviour_log_prob,
             "reward": reward, "discount": discount, "acted": acted})
         self._states.append(state)

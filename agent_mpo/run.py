@@ -150,8 +150,9 @@ class Training:
         # Loading needs only the state's structure and shapes; a fresh state is initialised
         # as one compiled computation (op by op took ~6 s on the 2-core machine).
         template = jax.eval_shape(lambda k: init_state(self.networks, k), key)
+        fresh = lambda: jax.device_get(jax.jit(init_state, static_argnums=0)(self.networks, key))
         state, self.counters, saved_orchestrator, _ = checkpoint.restore(
-            logdir, template, warm_start)
+            logdir, template, warm_start, fresh=fresh)
         self.orchestrator = Orchestrator(config, seed)
         if saved_orchestrator is not None:
             self.orchestrator.load_state_dict(saved_orchestrator)
@@ -199,7 +200,7 @@ class Training:
 
     def next_assignment(self):
         with self.lock:
-            assignment = self.orchestrator.next_assignment()
+            assignment = self.orchestrator.next_assignment(self.counters["env_steps"])
             self.orchestrator_scalars = self.orchestrator.scalars()
         return assignment
 

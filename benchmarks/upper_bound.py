@@ -12,10 +12,16 @@ to follow and the real one does not, the learning machinery works and perception
 credit assignment over sparse goal rewards is the gap; if this one fails too, the
 machinery is at fault.
 
-Kept out of every preset and of the evaluation report. Its log's `score` is the shaped
-return; the figures that count come from held-out worlds without shaping: A_full / E (the
-agent beside the expert over the expert) and CT, printed at the end and written to
-LOGDIR/upper_bound.json.
+The bonus travels as the observation "shaping_bonus" (agent_mpo.shaping's channel): the
+actor adds it to the return it stores, never to the network's previous-reward input.
+(Until issue 24 it was added to the reward itself, and with action_repeat 4 the network's
+previous-reward input is the summed step reward, so the shaping was an input of the
+network in the runs of results/upper_bound; docs/training.md says what they measured.)
+
+Kept out of every preset and of the evaluation report. Its log's `score` is the game's
+return (unshaped); the figures that count come from held-out worlds without shaping:
+A_full / E (the agent beside the expert over the expert) and CT, printed at the end and
+written to LOGDIR/upper_bound.json.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from agent_mpo.shaping import SHAPING_BONUS  # noqa: E402
 from goalcycle_suite.wrappers import EnvironmentWrapper  # noqa: E402
 
 SHAPING = 0.3  # reward per metre closed on the expert
@@ -50,7 +57,8 @@ class ShapedTowardsExpert(EnvironmentWrapper):
     def reset(self):
         timestep = self._env.reset()
         self._potential = self._phi(timestep.observation)
-        return timestep
+        return timestep._replace(observation={**timestep.observation,
+                                              SHAPING_BONUS: np.float32(0.0)})
 
     def step(self, action):
         timestep = self._env.step(action)
@@ -59,7 +67,9 @@ class ShapedTowardsExpert(EnvironmentWrapper):
         if potential is not None and self._potential is not None:
             bonus = self._scale * (self._gamma * potential - self._potential)
         self._potential = potential
-        return timestep._replace(reward=float(timestep.reward or 0.0) + bonus)
+        # Beside the reward, not in it: the previous-reward input never sees the shaping.
+        return timestep._replace(observation={**timestep.observation,
+                                              SHAPING_BONUS: np.float32(bonus)})
 
 
 def main(argv=None) -> int:

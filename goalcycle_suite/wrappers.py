@@ -7,6 +7,8 @@ else (specs, `task`, `physics`, ...) reaches the wrapped environment.
 from __future__ import annotations
 
 import dm_env
+import numpy as np
+from dm_env import specs
 
 
 class EnvironmentWrapper(dm_env.Environment):
@@ -40,3 +42,36 @@ class EnvironmentWrapper(dm_env.Environment):
         if name.startswith("__") or name == "_env":
             raise AttributeError(name)
         return getattr(self._env, name)
+
+
+# The observations GoalSensor adds: privileged readings of the hidden order, for training
+# targets and shaping (never a network input, never an evaluation's).
+GOAL_SENSOR_KEYS = ("next_goal", "next_goal_known", "paying_goal_distance")
+
+
+class GoalSensor(EnvironmentWrapper):
+    """Adds the focal player's privileged goal readings (GoalCycleTask.goal_sensor) to
+    every observation: "next_goal" (3,) float32, the goal that pays next in the player's
+    frame (zeros until the direction is fixed), "next_goal_known" () float32 (1 once it
+    is), and "paying_goal_distance" () float32, metres to the nearest goal whose entry
+    would pay now. Like the AVATAR sensor they read the game's hidden state: loss
+    targets and shaping only."""
+
+    def _with_goals(self, timestep):
+        offset, known, distance = self._env.task.goal_sensor(self._env.physics)
+        observation = {**timestep.observation, "next_goal": offset,
+                       "next_goal_known": np.float32(known),
+                       "paying_goal_distance": np.float32(distance)}
+        return timestep._replace(observation=observation)
+
+    def reset(self):
+        return self._with_goals(self._env.reset())
+
+    def step(self, action):
+        return self._with_goals(self._env.step(action))
+
+    def observation_spec(self):
+        return {**self._env.observation_spec(),
+                "next_goal": specs.Array((3,), np.float32, "next_goal"),
+                "next_goal_known": specs.Array((), np.float32, "next_goal_known"),
+                "paying_goal_distance": specs.Array((), np.float32, "paying_goal_distance")}

@@ -372,7 +372,11 @@ def test_upper_bound_shaping_is_potential_based_and_only_while_the_expert_is_vis
             return specs.BoundedArray((5,), np.float64, -1.0, 1.0)
 
     env = upper_bound.ShapedTowardsExpert(Scripted(), gamma=0.9, scale=0.5)
-    env.reset()
-    rewards = [env.step(np.zeros(5)).reward for _ in range(3)]
-    # 0.5 * (0.9 * -3 - -5); then 1 + nothing (hidden), then nothing (seen again only now).
-    assert rewards == pytest.approx([0.5 * (0.9 * -3.0 + 5.0), 1.0, 0.0])
+    assert env.reset().observation["shaping_bonus"] == 0.0
+    steps = [env.step(np.zeros(5)) for _ in range(3)]
+    # The game's rewards stay as they are: the bonus travels beside them (never in the
+    # previous-reward input): 0.5 * (0.9 * -3 - -5); then nothing (hidden), then nothing
+    # (seen again only now).
+    assert [t.reward for t in steps] == [0.0, 1.0, 0.0]
+    assert [float(t.observation["shaping_bonus"]) for t in steps] == pytest.approx(
+        [0.5 * (0.9 * -3.0 + 5.0), 0.0, 0.0])

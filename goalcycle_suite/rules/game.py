@@ -191,3 +191,23 @@ def score_route(
         reward, state = enter_goal(state, goal, orders)
         rewards.append(reward)
     return float(sum(rewards)), tuple(rewards)
+
+
+def paying_goals(state: PlayerGameState, orders: Sequence[Sequence[int]]) -> tuple[int, ...]:
+    """The goals whose entry would pay +1 now, in increasing order: every goal before the
+    first entry (or after a mistake's fresh start, only its neighbours on the cycle),
+    else the successors of the last goal in each direction still consistent."""
+    forward, backward = _validate_rewarding_orders(orders)
+    if state.last_goal is None:
+        return tuple(range(len(forward)))
+    paying = {successor(order, state.last_goal)
+              for bit, order in ((FORWARD_DIRECTION, forward), (REVERSE_DIRECTION, backward))
+              if state.directions & bit}
+    return tuple(sorted(paying))
+
+
+def next_goal(state: PlayerGameState, orders: Sequence[Sequence[int]]) -> int | None:
+    """The one goal whose entry pays next once the direction is fixed (two goals entered
+    in order since the last mistake); None while more than one goal would pay."""
+    paying = paying_goals(state, orders)
+    return paying[0] if len(paying) == 1 else None

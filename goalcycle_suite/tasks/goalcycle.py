@@ -445,6 +445,31 @@ class GoalCycleTask(composer.Task):
                                            int(self._yaw_adr[player]), out)
         return out, len(rows) > 1
 
+    def goal_sensor(self, physics, player: int = 0) -> tuple[np.ndarray, bool, float]:
+        """Privileged readings of the game's hidden order for player `player` (training
+        targets and shaping only, never an agent's input; see wrappers.GoalSensor):
+        the offset (3,) float32 of the goal that pays next, in the player's frame (x
+        forward, y left, z up; zeros while it is not fixed), whether it is fixed (the
+        direction is known: rules.game.next_goal), and the distance in metres to the
+        nearest goal whose entry would pay now (rules.game.paying_goals)."""
+        if not 0 <= player < len(self._avatars):
+            raise ValueError(f"player={player!r} is outside the task's players "
+                             f"[0, {len(self._avatars) - 1}]")
+        qpos = physics.data.qpos
+        here = qpos[self._xyz_adr[player]]
+        yaw = float(qpos[int(self._yaw_adr[player])])
+        state, orders = self._game_states[player], self._layout.orders
+        paying = list(game.paying_goals(state, orders))
+        offsets = self._goal_xyz[paying] - here
+        nearest = float(np.sqrt(np.min(np.sum(offsets[:, :2] ** 2, axis=1))))
+        out = np.zeros(3, dtype=np.float32)
+        goal = game.next_goal(state, orders)
+        if goal is not None:
+            dx, dy, dz = self._goal_xyz[goal] - here
+            c, s = math.cos(yaw), math.sin(yaw)
+            out[:] = (c * dx + s * dy, -s * dx + c * dy, dz)
+        return out, goal is not None, nearest
+
     def player_observation(self, physics, player: int) -> dict[str, np.ndarray]:
         """Player `player`'s observation in the current state, with the keys, shapes and
         dtypes of the environment's: "lidar" (14, 14, 9) float32 from its own viewpoint,
