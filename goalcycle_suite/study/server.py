@@ -98,14 +98,15 @@ def _key_hash(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-def free_path(folder: Path, name: str, suffix: str = "") -> Path:
+def free_path(folder: Path, name: str, suffix: str = "", own: Path | None = None) -> Path:
     """`folder/name`, or `NN_trial-2.mcap`, `-3`, ...: the first that neither a file nor a
-    trial's .part file holds, so a trial played again never reopens an earlier file."""
+    trial's .part file (other than `own`, the one being recovered) holds, so a trial
+    played again never reopens an earlier file."""
     stem, ext = name[:-5], name[-5:]  # ".mcap"
     for k in range(1, 10_000):
         candidate = f"{stem}{ext}" if k == 1 else f"{stem}-{k}{ext}"
         path = folder / (candidate + suffix)
-        if not path.exists() and not any(folder.glob(f".{candidate}.*.part")):
+        if not path.exists() and not any(p != own for p in folder.glob(f".{candidate}.*.part")):
             return path
     raise RuntimeError(f"no free recording name for {name} in {folder}")
 
@@ -189,7 +190,7 @@ class Registry:
                 try:
                     trajectory = read_trajectory(part, allow_truncated=True)
                 except Exception as error:  # noqa: BLE001 - keep it, never delete data
-                    target = free_path(folder, match["name"], suffix=".unreadable")
+                    target = free_path(folder, match["name"], ".unreadable", part)
                     os.replace(part, target)
                     log.warning("kept unreadable %s as %s: %s", part, target.name, error)
                     continue
@@ -204,7 +205,7 @@ class Registry:
                     index = int(meta["trial_index"])
                 except (KeyError, ValueError):
                     index = int(match["name"].split("_", 1)[0]) - 1
-                target = free_path(folder, match["name"])
+                target = free_path(folder, match["name"], own=part)
                 os.replace(part, target)
                 summary = trial_summary(os.fspath(target))
                 started = datetime.datetime.fromtimestamp(
