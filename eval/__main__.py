@@ -3,6 +3,7 @@
     python -m eval report --checkpoint runs/medal --out reports/medal
     python -m eval report --policy remember --out reports/remember --quick
     python -m eval ct --policy follower --out reports/follower_ct --workers 2
+    python -m eval memory --checkpoint runs/medal --worlds 48 --out runs/medal/memory
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ SECTION_HELP = {
     "neural": "linear probes of the agent's beliefs: social and goal neurons",
     "relocation": "path or order: the goals move after the expert drops out",
     "selectivity": "whom it learns from: several co-players, one rewarding",
+    "memory": "Delta_mem: the score after the expert left, shown minus never shown, "
+              "with controls and the reference policies beside it",
 }
 
 
@@ -62,6 +65,34 @@ def _names(flag: str, allowed: tuple[str, ...]):
                                              f"each of {', '.join(allowed)} at most once")
         return names
     return parse
+
+
+def _world_size(text: str) -> float:
+    from goalcycle_suite.params import RANGES
+    low, high = RANGES["world_size"]
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed; --world-size takes metres, "
+                                         f"a number in [{low:g}, {high:g}]")
+    return value
+
+
+def _add_memory(parser: argparse.ArgumentParser) -> None:
+    from eval.memory import DEFAULT_TASK, DEFAULT_WORLDS, MAX_WORLDS, QUICK_WORLDS
+    from goalcycle_suite.suite import TASKS
+    parser.add_argument("--worlds", metavar="N", type=_integer("--worlds", 1, MAX_WORLDS),
+                        default=None,
+                        help=f"held-out worlds, each played in four paired episodes per "
+                             f"policy (default {DEFAULT_WORLDS}, --quick {QUICK_WORLDS})")
+    parser.add_argument("--task", choices=sorted(TASKS), default=None,
+                        help="the task measured instead of the setting the agent trained in "
+                             f"(a checkpoint's run's task; for --policy {DEFAULT_TASK})")
+    parser.add_argument("--world-size", metavar="M", type=_world_size, default=None,
+                        help="the world's side in metres instead of the trained setting's "
+                             "(a checkpoint's run's; for --policy 16)")
 
 
 def _checkpoint(text: str) -> str:
@@ -163,6 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
                                   description=f"The {name} section alone: "
                                               f"{SECTION_HELP[name]}.")
         _add_common(sub)
+        if name == "memory":
+            _add_memory(sub)
         sub.set_defaults(command_parser=sub)
     return parser
 
@@ -211,7 +244,17 @@ def main(argv=None) -> int:
         except Exception as error:  # noqa: BLE001 - any failure to load is the user's input
             command.error(f"--checkpoint {args.checkpoint!r}: not a readable agent checkpoint "
                           f"({type(error).__name__}: {error})")
-    report = build_report(policy, settings, args.out, sections, args.baselines)
+    section_options = {}
+    if "memory" in sections and load_section("memory") is not None:
+        from eval import memory
+        try:  # one setting for the policy and its baselines: the same worlds
+            section_options["memory"] = {"config": memory.config_for(
+                policy, settings, getattr(args, "worlds", None), getattr(args, "task", None),
+                getattr(args, "world_size", None))}
+        except (ValueError, TypeError) as error:
+            command.error(f"memory: {error}")
+    report = build_report(policy, settings, args.out, sections, args.baselines,
+                          section_options=section_options)
     print(f"report: {os.path.join(args.out, report['files']['markdown'])}")
     if report["files"]["html"]:
         print(f"html:   {os.path.join(args.out, report['files']['html'])}")

@@ -161,8 +161,13 @@ class PlayedEpisode:
 
 def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None, *,
                 record: str | None = None, source: str = "eval",
-                metadata: Mapping[str, str] | None = None) -> PlayedEpisode:
+                metadata: Mapping[str, str] | None = None,
+                sample_seed: int | None = None) -> PlayedEpisode:
     """Plays one episode of `policy` in `env` (closed afterwards), calling the observer.
+
+    sample_seed: None, the agent acts with its policy's mean; an integer, an agent
+    checkpoint samples its actions as in training from a generator seeded with it (the
+    same seed, the same episode). Reference policies take None.
 
     record: an MCAP path; the episode is recorded there (goalcycle_suite.recording) with
     `source` and the policy's fields plus `metadata` as the recording's metadata. An
@@ -181,7 +186,10 @@ def run_episode(policy: PolicySpec, env, observer: EpisodeObserver | None = None
                 metadata={"policy": policy.label, "policy_kind": policy.kind,
                           "policy_source": policy.source, **dict(metadata or {})})
             env = recorder
-        actor = factory(policy)(env)
+        if sample_seed is None:
+            actor = factory(policy)(env)
+        else:
+            actor = factory(policy, sampled=True)(env, seed=int(sample_seed))
         belief_of = None
         if recorder is not None and policy.kind == "checkpoint":
             import agent_mpo

@@ -2,7 +2,9 @@
 
 An agent checkpoint is loaded once per process (its actors act in NumPy, see
 agent_mpo.actor); reference policies come from goalcycle_suite.bots.baselines.
-Agent actors act with the Gaussian's mean (deterministic evaluation).
+Agent actors act with the Gaussian's mean (deterministic evaluation), unless a section
+asks for sampled actions (`factory(spec, sampled=True)`, eval memory), whose actors then
+take the episode's seed.
 """
 
 from __future__ import annotations
@@ -12,19 +14,27 @@ from typing import Callable
 
 from eval.common import PolicySpec
 
-_FACTORIES: dict[tuple[str, str], Callable] = {}
+_FACTORIES: dict[tuple[str, ...], Callable] = {}
 
 
-def factory(spec: PolicySpec) -> Callable:
-    """`make_actor(env)` for `spec`, built once per process and cached."""
-    key = (spec.kind, spec.source)
+def factory(spec: PolicySpec, sampled: bool = False) -> Callable:
+    """`make_actor(env)` for `spec`, built once per process and cached.
+
+    sampled: an agent checkpoint's actors sample their actions as in training; their
+    `make_actor(env, seed=...)` takes the seed of the actions' generator. Reference
+    policies have no sampled mode."""
+    if sampled and spec.kind != "checkpoint":
+        raise ValueError(f"sampled actions: policy {spec.source!r} is a reference policy; "
+                         "only an agent checkpoint samples its actions")
+    # The mean-action key stays (kind, source): tests put stand-in factories there.
+    key = (spec.kind, spec.source) + (("sampled",) if sampled else ())
     if key not in _FACTORIES:
         if spec.kind == "reference":
             from goalcycle_suite.bots.baselines import ANALYSIS_BASELINES, BASELINES
             _FACTORIES[key] = {**BASELINES, **ANALYSIS_BASELINES}[spec.source]
         else:
             import agent_mpo
-            _FACTORIES[key] = agent_mpo.actor_factory(spec.source, deterministic=True)
+            _FACTORIES[key] = agent_mpo.actor_factory(spec.source, deterministic=not sampled)
     return _FACTORIES[key]
 
 

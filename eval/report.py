@@ -17,7 +17,9 @@ whose module does not exist (yet) is skipped with a note in the report; any othe
 error is raised. A section module provides `run(policy, settings, out_dir) ->
 SectionResult` and, optionally, `compare(results_by_label, out_dir) -> (markdown,
 figures)` for the table beside the reference policies (without it the report compares
-`numbers["summary"]`, when the section gives one).
+`numbers["summary"]`, when the section gives one). `section_options[name]` are keyword
+arguments of that section's `run` (e.g. eval memory's `config`), the same for the policy
+and its baselines, so that they play the same worlds.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from goalcycle_suite import seeds
 from eval.common import REFERENCE_POLICIES, PolicySpec, SectionResult, Settings
 
 SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural", "relocation",
-            "selectivity")
+            "selectivity", "memory")
 SECTION_MODULES = {name: f"eval.{name}" for name in SECTIONS}
 REFERENCE_LABELS = {"random": "random", "oracle": "solo oracle", "follower": "follower",
                     "remember": "follow-and-remember", "path": "path replayer"}
@@ -135,9 +137,11 @@ def seeds_text(settings: Settings) -> str:
 
 def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
                  sections: Sequence[str] = SECTIONS, baselines: Sequence[str] = (),
-                 log=None) -> dict[str, Any]:
+                 log=None, section_options: Mapping[str, Mapping[str, Any]] | None = None
+                 ) -> dict[str, Any]:
     """Runs `sections` for `policy` (and the reference `baselines` beside it); writes the
-    report files into `out_dir`; returns what report.json holds."""
+    report files into `out_dir`; returns what report.json holds. section_options: keyword
+    arguments of each named section's `run`."""
     sections = list(sections)
     for name in sections:
         if name not in SECTION_MODULES:
@@ -149,6 +153,10 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
         raise ValueError(f"baselines {list(baselines)} name a policy twice")
     if policy.kind == "reference" and policy.source in baselines:
         raise ValueError(f"baseline {policy.source!r} is the policy under test")
+    section_options = dict(section_options or {})
+    unknown = sorted(set(section_options) - set(SECTION_MODULES))
+    if unknown:
+        raise ValueError(f"section_options name {unknown}, not among {tuple(SECTION_MODULES)}")
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     os.makedirs(out_dir, exist_ok=True)
     started = time.time()
@@ -163,7 +171,8 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
             continue
         log(f"[eval] section {name}: {policy.label}")
         start = time.perf_counter()
-        result = module.run(policy, settings, out_dir)
+        options = dict(section_options.get(name, {}))
+        result = module.run(policy, settings, out_dir, **options)
         if not isinstance(result, SectionResult):
             raise TypeError(f"eval.{name}.run returned {type(result).__name__}, not SectionResult")
         entry = {"name": name, "result": result, "seconds": time.perf_counter() - start,
@@ -173,7 +182,7 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
             prefix = os.path.join("baselines", spec.source)
             start = time.perf_counter()
             other = module.run(spec, dataclasses.replace(settings, recordings_per_section=0),
-                               os.path.join(out_dir, prefix))
+                               os.path.join(out_dir, prefix), **options)
             entry["baselines"][spec.label] = (_relocate(other, prefix),
                                               time.perf_counter() - start)
         if baseline_specs:
