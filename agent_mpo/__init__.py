@@ -11,46 +11,31 @@ import os
 from agent_mpo.config import ABLATIONS, PRESETS, MPOConfig, get_config
 
 
-def _checkpoint_path(path: str) -> str:
-    from agent_mpo import checkpoint
-    if os.path.isdir(path):
-        found = checkpoint.list_checkpoints(path)
-        if not found:
-            raise FileNotFoundError(f"no checkpoint in {path}")
-        return found[-1]
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    return path
-
-
 def load_params(path: str):
-    """(networks, online parameters) from a checkpoint file or the newest good one in a logdir."""
+    """(networks, online parameters) of an agent: an exported agent (agent_mpo.export: its
+    file, or a folder holding agent.safetensors), a checkpoint file, or the newest good
+    checkpoint in a training logdir."""
     import jax
 
-    from agent_mpo import checkpoint
+    from agent_mpo import checkpoint, export
     from agent_mpo.learner import init_state
     from agent_mpo.networks import Networks
 
-    directory = path if os.path.isdir(path) else None
-    path = _checkpoint_path(path)
-    if directory is not None:
-        # The newest *readable* checkpoint's configuration: a corrupt newest file is
-        # skipped here as load_latest skips it below.
-        config = checkpoint.latest_config(directory)
-        if config is None:
-            raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
-    else:
-        config = checkpoint.read_metadata(path)["config"]
-    networks = Networks(config, action_dim=5)
+    file, meta = export.resolve(path)
+    networks = Networks(meta["config"], action_dim=5)
     # Loading needs only the tree's structure and shapes: no parameters are initialised.
     template = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
-    if directory is not None:
-        loaded = checkpoint.load_latest(directory, template)
+    if meta["export"]:
+        return networks, export.load_params(file, template.params)
+    if os.path.isdir(path):
+        # The newest *readable* checkpoint: a corrupt newest file is skipped, as
+        # load_latest skips it.
+        loaded = checkpoint.load_latest(path, template)
         if loaded is None:
-            raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
+            raise checkpoint.CheckpointError(f"{path}: no readable checkpoint")
         state = loaded[1]
     else:
-        state = checkpoint.load(path, template)[0]
+        state = checkpoint.load(file, template)[0]
     return networks, jax.device_get(state.params)
 
 

@@ -158,7 +158,9 @@ def restore(logdir: str, template, warm_start: str | None = None, fresh=None):
 
     A logdir holding a good checkpoint resumes from it (warm_start is then ignored). Else,
     with `warm_start` (a checkpoint file or a run's logdir), the run starts from that
-    checkpoint's learner state and counters, so its steps count the experience behind
+    checkpoint's learner state and counters; with an exported agent (agent_mpo.export: its
+    file or folder) from its online parameters (the target networks equal to them), its
+    duals, learner step and counters, with `fresh()`'s optimiser moments and PRNG key, so its steps count the experience behind
     them, with a fresh orchestrator; the template's shapes must match (CheckpointError
     names the array otherwise) and logdir/WARM_START records the source. Else (None,
     zero counters, None, None): a fresh start. `source` is the checkpoint file used.
@@ -176,6 +178,15 @@ def restore(logdir: str, template, warm_start: str | None = None, fresh=None):
         return state, counters, orchestrator_state, path
     if warm_start is None:
         return None, counters, None, None
+    from agent_mpo import export
+    if export.is_export(warm_start):
+        if fresh is None:
+            raise CheckpointError(f"--warm-start {warm_start}: an exported agent has no "
+                                  "optimiser moments; restore(fresh=...) must give a fresh "
+                                  "state to take them from")
+        path = export.export_file(warm_start)
+        state, config, saved = export.load_training_state(path, template, fresh())
+        return _warm_started(logdir, path, state, config, saved, counters, exported=True)
     initial = None if fresh is None else fresh()
     if os.path.isdir(warm_start):
         loaded = load_latest(warm_start, template, initial)
@@ -190,19 +201,27 @@ def restore(logdir: str, template, warm_start: str | None = None, fresh=None):
         state, config, saved = load(path, template, initial)
     else:
         raise CheckpointError(f"--warm-start {warm_start!r}: no such file or folder; expected "
-                              "an agent checkpoint file or a training logdir")
+                              "an agent checkpoint file, a training logdir or an exported "
+                              "agent")
+    return _warm_started(logdir, path, state, config, saved, counters, exported=False)
+
+
+def _warm_started(logdir, path, state, config, saved, counters, exported: bool):
     saved.pop("orchestrator", None)
     counters.update(saved)
     os.makedirs(logdir, exist_ok=True)
     record = {"checkpoint": os.path.abspath(path), "env_steps": int(counters["env_steps"]),
               "task": config.task, "task_overrides": [list(kv) for kv in config.task_overrides],
-              "ablation": config.ablation}
+              "ablation": config.ablation,
+              # An export: fresh optimiser moments, target networks = its online networks.
+              "exported": exported}
     tmp = os.path.join(logdir, WARM_START + ".tmp")
     with open(tmp, "w") as f:
         json.dump(record, f, indent=1)
     os.replace(tmp, os.path.join(logdir, WARM_START))
-    print(f"warm start from {path} ({config.task}, {config.ablation}) at "
-          f"{counters['env_steps']:,} environment steps")
+    print(f"warm start from {'the exported agent ' if exported else ''}{path} "
+          f"({config.task}, {config.ablation}) at {counters['env_steps']:,} environment steps"
+          + (" (fresh optimiser moments)" if exported else ""))
     return state, counters, None, path
 
 

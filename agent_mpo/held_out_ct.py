@@ -3,7 +3,8 @@
     python -m agent_mpo.held_out_ct LOGDIR [--seeds 8] [--first-seed 900000000] [--out FILE]
                                            [--task TASK] [--set task.NAME=VALUE ...]
 
-Loads the newest good checkpoint in LOGDIR (or the checkpoint file given) and runs
+Loads the newest good checkpoint in LOGDIR (or the checkpoint file, or the exported agent:
+agent_mpo.export, its file or a folder holding it) and runs
 goalcycle_suite.metrics.measure_ct on the run's task and task overrides (or, for a
 transfer test, another task and task parameters given by --task and --set) with the bot as
 expert (measure_ct sets each of its three episodes' dropout), one world per seed, acting
@@ -33,24 +34,14 @@ import numpy as np
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN as FIRST_HELD_OUT_SEED
 
 
-def _newest_readable(directory: str) -> str:
-    from agent_mpo import checkpoint
-    for path in reversed(checkpoint.list_checkpoints(directory)):
-        try:
-            checkpoint.read_metadata(path)
-            return path
-        except checkpoint.CheckpointError:
-            continue
-    raise checkpoint.CheckpointError(f"{directory}: no readable checkpoint")
-
-
 def evaluation_setting(path: str, task: str | None = None, task_settings: Sequence[str] = ()):
-    """(checkpoint file, task, task_kwargs) that held_out_ct evaluates: the newest good
-    checkpoint at `path` on the run's own task and task parameters, or on `task` with the
+    """(agent file, task, task_kwargs) that held_out_ct evaluates: the agent at `path` (an
+    exported agent or its folder, a checkpoint file, or a logdir's newest good checkpoint:
+    agent_mpo.export.resolve) on the run's own task and task parameters, or on `task` with the
     parameters changed by `task_settings` (["task.world_size=20", ...], as run.py's --set
     takes them); the bot is the expert, and measure_ct sets each episode's dropout. A bad
     task or parameter raises ValueError or TypeError here, before any episode."""
-    from agent_mpo import checkpoint
+    from agent_mpo import export
     from agent_mpo.config import parse_overrides
     from goalcycle_suite import suite
 
@@ -61,8 +52,8 @@ def evaluation_setting(path: str, task: str | None = None, task_settings: Sequen
     if task is not None and task not in suite.TASKS:
         raise ValueError(f"--task {task!r} is not a GoalCycle3D task; valid tasks are "
                          f"{sorted(suite.TASKS)}")
-    checkpoint_file = _newest_readable(path) if os.path.isdir(path) else path
-    config = checkpoint.read_metadata(checkpoint_file)["config"]
+    checkpoint_file, meta = export.resolve(path)
+    config = meta["config"]
     config = config.replace(task=task or config.task,
                             **parse_overrides(list(task_settings), config))
     task_kwargs = {**config.task_kwargs(), "coplayer": "bot"}
@@ -88,9 +79,12 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     own_setting = task is None and not task_settings  # not a transfer test
     checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings)
     world_seeds = range(first_seed, first_seed + seeds)
-    from agent_mpo import checkpoint
-    counters = checkpoint.read_metadata(checkpoint_file)["counters"]
-    out = {"checkpoint": os.path.basename(checkpoint_file),
+    from agent_mpo import export
+    meta = export.resolve(checkpoint_file)[1]
+    counters = meta["counters"]
+    # "checkpoint": the training checkpoint the parameters come from (an export's source).
+    out = {"checkpoint": meta["source"] or os.path.basename(checkpoint_file),
+           **({"agent": os.path.basename(checkpoint_file)} if meta["export"] else {}),
            "env_steps": counters["env_steps"], "task": task, "task_kwargs": task_kwargs,
            "own_setting": own_setting,  # what agent_mpo.plots draws
            "seeds": [first_seed, first_seed + seeds - 1]}
@@ -109,8 +103,9 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("path", help="a run's logdir (its newest good checkpoint) or a "
-                                     "checkpoint file")
+    parser.add_argument("path", help="a run's logdir (its newest good checkpoint), a "
+                                     "checkpoint file, or an exported agent (its file or "
+                                     "folder)")
     parser.add_argument("--seeds", type=int, default=8, help="held-out worlds (default 8)")
     parser.add_argument("--first-seed", type=int, default=FIRST_HELD_OUT_SEED,
                         help="the first world's seed (default 900000000)")

@@ -93,7 +93,8 @@ def parse_args(argv=None):
                         help="with --distributed ray on this machine: CPUs Ray may use "
                              "(default: all)")
     parser.add_argument("--expert-checkpoint", default=None, metavar="PATH",
-                        help="a trained agent (checkpoint file or logdir) as the expert: it "
+                        help="a trained agent (checkpoint file, logdir or exported agent) "
+                             "as the expert: it "
                              "drives the first co-player of every training world on its own "
                              "observations (agent_mpo.expert_coplayer), so this run is a "
                              "second generation taught by the first; the other co-players and "
@@ -102,17 +103,21 @@ def parse_args(argv=None):
                         help="a new logdir starts from this checkpoint (file or logdir) "
                              "instead of from scratch: its learner state (networks, "
                              "optimisers, duals) and its step counts, with this run's own "
+                             "configuration and task; or from an exported agent "
+                             "(agent_mpo.export, its file or folder: its networks, duals "
+                             "and step counts, fresh optimiser moments), with this run's own "
                              "configuration and task (the networks' shapes must match) and a "
                              "fresh orchestrator; recorded in warm_start.json. A staged "
                              "curriculum by hand: e.g. four_goals, then five_goals in 20 m")
     args = parser.parse_args(argv)
     if args.warm_start is not None and not os.path.exists(args.warm_start):
         parser.error(f"--warm-start {args.warm_start!r}: no such file or folder; expected "
-                     "an agent checkpoint file or a training logdir")
+                     "an agent checkpoint file, a training logdir or an exported agent")
     if args.expert_checkpoint is not None:
         if not os.path.exists(args.expert_checkpoint):
             parser.error(f"--expert-checkpoint {args.expert_checkpoint!r}: no such file or "
-                         "folder; expected an agent checkpoint file or a training logdir")
+                         "folder; expected an agent checkpoint file, a training logdir or "
+                         "an exported agent")
         if args.distributed != "none":
             parser.error("--expert-checkpoint is taken by the embedded run only "
                          "(--distributed none)")
