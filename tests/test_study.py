@@ -4,6 +4,7 @@ and a Ctrl-C of the real command."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -27,7 +28,8 @@ from goalcycle_suite import probes  # noqa: E402
 from goalcycle_suite.recording import read_trajectory  # noqa: E402
 from goalcycle_suite.study import protocol  # noqa: E402
 from goalcycle_suite.study.server import create_app  # noqa: E402
-from goalcycle_suite.study.studyfile import StudyError, load_study, parse_study  # noqa: E402
+from goalcycle_suite.study.studyfile import (  # noqa: E402
+    DEFAULT_MAX_PLAYING, StudyError, load_study, parse_study)
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "studies" / "example.toml"
@@ -507,3 +509,370 @@ def _get(url):
         return urllib.request.urlopen(url, timeout=2).read()
     except (urllib.error.URLError, OSError):
         return None
+
+
+# ---- issue 25: rounds start from no key, crashes lose at most a flush, places, origins --
+
+
+def play_trial(ws, keys=None):
+    """Starts the trial the page shows, holds `keys` from the first state on, and returns
+    the messages up to its trial_end."""
+    ws.send_json({"type": "start"})
+    first = ws.receive_json()
+    if keys is not None:
+        ws.send_json({"type": "keys", "keys": keys})
+    return [first] + receive_until(ws, "trial_end")
+
+
+def test_keys_held_at_a_rounds_end_do_not_carry_into_the_next(client):
+    with client.websocket_connect("/ws") as ws:
+        creds, _ = join(client, ws)
+        play_trial(ws, ["w", "left"])  # held to the end of round 1, never released
+        ws.send_json({"type": "keys", "keys": ["w"]})  # between rounds: dropped
+        receive_until(ws, "trial")
+        play_trial(ws)  # round 2 with no key sent
+    folder = client.out / creds["participant"]
+    first = read_trajectory(folder / "01_solo.mcap")
+    assert (first.actions[-10:, 0] == 1.0).all()  # W was held to the end of round 1
+    second = read_trajectory(folder / "02_beside_bot.mcap")
+    assert second.num_steps == 30
+    np.testing.assert_array_equal(second.actions, 0.0)  # every step from no input
+
+
+def test_a_crashed_trials_part_file_is_recovered_at_start(tmp_path):
+    """What kill -9 leaves (a trial's hidden .part file, flushed every 30 steps, not in
+    participant.json) is recovered by the next server: renamed, listed as interrupted,
+    and the participant goes on with the next trial."""
+    from goalcycle_suite.study.world import TrialWorld
+    study = small_study()
+    with TestClient(create_app(study, tmp_path, token=TOKEN, warmup=False)) as c:
+        creds = c.post("/api/participants").json()
+    folder = tmp_path / "unit" / creds["participant"]
+    world = TrialWorld(study.trials[0], folder / "01_solo.mcap",
+                       {"participant_id": creds["participant"], "study": "unit",
+                        "trial": "solo", "trial_index": "0"})
+    for _ in range(40):
+        world.step(["w"])
+    part = Path(world._partial)
+    assert part.name == ".01_solo.mcap.0.part"
+    data = part.read_bytes()  # the file as a crash leaves it: the recorder never closes it
+    world.close()
+    part.write_bytes(data)
+    (folder / "01_solo.mcap").unlink()
+    app = create_app(study, tmp_path, token=TOKEN, warmup=False)
+    assert [(r["participant"], r["file"], r["steps"]) for r in
+            app.state.study_server.recovered] == [(creds["participant"], "01_solo.mcap", 30)]
+    assert sorted(os.listdir(folder)) == ["01_solo.mcap", "participant.json"]
+    trajectory = read_trajectory(folder / "01_solo.mcap", allow_truncated=True)
+    assert trajectory.num_steps == 30 and not trajectory.complete
+    np.testing.assert_array_equal(trajectory.actions[:, 0], 1.0)
+    row = json.loads((folder / "participant.json").read_text())["trials"][0]
+    assert (row["index"], row["status"], row["recovered"], row["steps"]) == \
+        (0, "interrupted", True, 30)
+    with TestClient(app) as c:
+        with c.websocket_connect("/ws") as ws:
+            ws.send_json({"type": "hello", **creds})
+            assert ws.receive_json()["next"] == 1
+            assert ws.receive_json()["trial"]["name"] == "beside_bot"
+
+
+def test_a_trial_played_again_writes_a_new_file(client):
+    """A recording already on disk (a crashed trial recovered, a file an older server
+    left unlisted) is never reopened: the trial played again gets a name of its own."""
+    creds = client.post("/api/participants").json()
+    folder = client.out / creds["participant"]
+    (folder / "01_solo.mcap").write_bytes(b"an earlier recording")
+    (folder / ".01_solo-2.mcap.0.part").write_bytes(b"a crashed one")
+    with client.websocket_connect("/ws") as ws:
+        join(client, ws, creds)
+        play_trial(ws)
+    assert (folder / "01_solo.mcap").read_bytes() == b"an earlier recording"
+    assert (folder / ".01_solo-2.mcap.0.part").read_bytes() == b"a crashed one"
+    assert read_trajectory(folder / "01_solo-3.mcap").num_steps == 45
+    row = json.loads((folder / "participant.json").read_text())["trials"][0]
+    assert row["file"] == "01_solo-3.mcap" and row["status"] == "completed"
+    url = f"/api/experimenter/recordings/{creds['participant']}/01_solo-3.mcap"
+    assert client.get(url, params={"token": TOKEN}).status_code == 200
+
+
+def test_worlds_beyond_the_cap_wait_their_turn(tmp_path):
+    study = dataclasses.replace(small_study(), max_playing=1)
+    with TestClient(create_app(study, tmp_path, token=TOKEN, warmup=False)) as c:
+        with c.websocket_connect("/ws") as first, c.websocket_connect("/ws") as second:
+            join(c, first)
+            creds = c.post("/api/participants").json()
+            second.send_json({"type": "hello", **creds})
+            welcome, waiting = second.receive_json(), second.receive_json()
+            assert welcome["type"] == "welcome"
+            assert waiting == {"type": "waiting", "index": 0, "count": 3, "position": 1,
+                               "playing": 1, "capacity": 1}
+            stats = c.get("/api/experimenter/stats", params={"token": TOKEN}).json()
+            assert stats["places"] == {"capacity": 1, "used": 1, "waiting": 1}
+            play_trial(first)  # the first's world closes: its place goes to the second
+            assert receive_until(second, "trial")[0]["type"] == "loading"
+            waiting = first.receive_json()  # and the first waits behind the second
+            assert waiting["type"] == "waiting" and waiting["index"] == 1
+            play_trial(second)
+            assert receive_until(first, "trial")[-1]["index"] == 1
+
+
+def test_the_experimenter_sees_gaps_and_restarts(client):
+    creds = client.post("/api/participants").json()
+    with client.websocket_connect("/ws") as ws:
+        join(client, ws, creds)
+        ws.send_json({"type": "start"})
+        ws.receive_json()
+        time.sleep(0.5)  # the test does not read: the server's sends are not held up,
+        receive_until(ws, "trial_end")  # so the world steps on time
+    stats = client.get("/api/experimenter/stats", params={"token": TOKEN}).json()
+    lateness = stats["lateness"]
+    assert {"restarts", "max_gap_ms"} <= set(lateness)
+    assert 25 < lateness["max_gap_ms"] < 5000
+    table = client.get("/api/experimenter/participants", params={"token": TOKEN}).json()
+    row = table["participants"][0]["trials"][0]
+    assert 25 < row["max_gap_ms"] < 5000 and row["restarts"] >= 0
+    page = client.get("/static/experimenter.js").text
+    assert "restarts" in page and "max_gap_ms" in page
+
+
+def test_a_stall_shows_as_a_gap_and_a_restart(client):
+    """A world that stops for a while (a blocked loop) is seen as its largest gap and a
+    schedule restart, where the lateness of its steps says little."""
+    server = client.server
+
+    def slow_factory(trial, path, metadata, seed):
+        world = TrialWorld(trial, path, metadata, seed=seed)
+        step = world.step
+
+        def stalling(keys):
+            if world.steps == 10:
+                time.sleep(0.6)  # on the event loop, as a compile would
+            return step(keys)
+        world.step = stalling
+        return world
+    from goalcycle_suite.study.world import TrialWorld
+    server.world_factory = slow_factory
+    with client.websocket_connect("/ws") as ws:
+        creds, _ = join(client, ws)
+        play_trial(ws)
+    row = client.get("/api/experimenter/participants",
+                     params={"token": TOKEN}).json()["participants"][0]["trials"][0]
+    assert row["max_gap_ms"] >= 550 and row["restarts"] == 1
+    lateness = client.get("/api/experimenter/stats", params={"token": TOKEN}).json()["lateness"]
+    assert lateness["max_gap_ms"] >= 550 and lateness["restarts"] == 1
+    assert lateness["max_ms"] < 550  # the lateness alone would not show the stall
+
+
+def test_experimenter_page_takes_its_token_from_the_address_only(client):
+    bearer = {"Authorization": f"Bearer {TOKEN}"}
+    refused = client.get("/experimenter", headers=bearer)
+    assert refused.status_code == 403 and "?token=" in refused.json()["detail"]
+    assert client.get("/experimenter", params={"token": TOKEN}).status_code == 200
+    assert client.get("/api/experimenter/stats", headers=bearer).status_code == 200
+    assert "URLSearchParams(location.search).get(\"token\")" in \
+        client.get("/static/experimenter.js").text
+
+
+def test_sign_up_checks_the_origin_and_caps_the_body(client):
+    evil = {"Origin": "http://evil.example", "Content-Type": "text/plain"}
+    refused = client.post("/api/participants", headers=evil, content=b"x")
+    assert refused.status_code == 403 and "Origin" in refused.json()["detail"]
+    assert client.post("/api/participants", headers={"Origin": "null"}).status_code == 403
+    assert client.post("/api/participants",
+                       headers={"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    big = client.post("/api/participants", content=b"x" * (5 << 20),
+                      headers={"Origin": "http://testserver"})
+    assert big.status_code == 413 and "at most 1024 bytes" in big.json()["detail"]
+
+    def chunks():
+        for _ in range(8):
+            yield b"y" * 512
+    assert client.post("/api/participants", content=chunks()).status_code == 413
+    assert not client.server.registry.participants  # none of these made a participant
+    ok = client.post("/api/participants", headers={"Origin": "http://testserver"})
+    assert ok.status_code == 200 and ok.json()["participant"] == "p0001"
+
+
+def test_a_refused_sign_up_says_when_to_retry(client):
+    responses = [client.post("/api/participants") for _ in range(40)]
+    refused = next(r for r in responses if r.status_code == 429)
+    assert refused.headers["Retry-After"] == "1" and refused.json()["retry_after"] == 1
+    time.sleep(1.1)
+    assert client.post("/api/participants").status_code == 200
+
+
+def test_study_file_cap_and_output_folder(tmp_path):
+    trial = {"name": "t", "probe": SOLO}
+    study = parse_study({"study": {"name": "s"}, "trials": [trial]})
+    assert study.max_playing == DEFAULT_MAX_PLAYING == 16 and study.out is None
+    for bad in (0, -1, 1.5, True, "8", 100_000):
+        with pytest.raises(StudyError, match=r"max_playing .* must be a whole number"):
+            parse_study({"study": {"name": "s", "max_playing": bad}, "trials": [trial]})
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "sub" / "s.toml"
+    path.write_text(f'[study]\nname = "s"\nout = "results"\nmax_playing = 4\n'
+                    f'[[trials]]\nname = "t"\nprobe = "{SOLO}"\n')
+    study = load_study(path)
+    assert study.out == os.fspath(tmp_path / "sub" / "results") and study.max_playing == 4
+    with pytest.raises(StudyError, match=r"study file .*missing.toml' does not exist"):
+        load_study(tmp_path / "missing.toml")
+    with pytest.raises(StudyError, match="is a folder"):
+        load_study(tmp_path)
+
+
+def _command(*args, env=None, timeout=60):
+    env = {k: v for k, v in (env or os.environ).items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    return subprocess.run([sys.executable, "-m", "goalcycle_suite.study", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_command_fails_cleanly():
+    checked = _command("check", os.fspath(EXAMPLE))  # no display, no MUJOCO_GL
+    assert checked.returncode == 0 and checked.stderr == "", checked.stderr
+    assert "at most 16 playing at once" in checked.stdout
+    missing = _command("check", "no/such/study.toml")
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert "error: study file 'no/such/study.toml' does not exist" in missing.stderr
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        served = _command("serve", os.fspath(EXAMPLE), "--port", str(port), "--no-warmup",
+                          "--out", os.fspath(REPO / "runs" / "never"),
+                          env=dict(os.environ, GOALCYCLE_STUDY_TOKEN=TOKEN))
+    assert served.returncode == 2 and "Traceback" not in served.stderr
+    assert f"--port {port}: 127.0.0.1:{port} cannot be listened on" in served.stderr
+    assert "experimenter" not in served.stdout and TOKEN not in served.stdout + served.stderr
+
+
+def _serve(study_file, out, port, *extra, env=None):
+    return subprocess.Popen(
+        [sys.executable, "-m", "goalcycle_suite.study", "serve", os.fspath(study_file),
+         "--port", str(port), "--out", os.fspath(out), *extra],
+        cwd=REPO, env=dict(os.environ, GOALCYCLE_STUDY_TOKEN=TOKEN, **(env or {})),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(process):
+    if process.poll() is None:
+        process.kill()
+    return process.communicate(timeout=30)[0]
+
+
+def test_kill_9_loses_at_most_the_last_flush(tmp_path):
+    """The real command killed with SIGKILL mid-trial, then started again on the same
+    folder: the trial's flushed steps are kept, listed as interrupted, and the
+    participant reconnects to the next trial."""
+    from websockets.sync.client import connect
+    import urllib.request
+    study_file = tmp_path / "crash.toml"
+    study_file.write_text(f'[study]\nname = "crash"\n[[trials]]\nname = "solo"\n'
+                          f'probe = "{SOLO}"\nlength = 3000\n[[trials]]\nname = "again"\n'
+                          f'probe = "{SOLO}"\nlength = 30\n')
+    port, out = free_port(), tmp_path / "out"
+    base = f"http://127.0.0.1:{port}"
+    process = _serve(study_file, out, port, "--no-warmup")
+    try:
+        assert wait_for(lambda: _get(base + "/api/study") is not None, timeout=60)
+        request = urllib.request.Request(base + "/api/participants", method="POST")
+        creds = json.loads(urllib.request.urlopen(request, timeout=10).read())
+        with connect(f"ws://127.0.0.1:{port}/ws") as ws:
+            ws.send(json.dumps({"type": "hello", **creds}))
+            while json.loads(ws.recv(timeout=30))["type"] != "trial":
+                pass
+            ws.send(json.dumps({"type": "start"}))
+            ws.send(json.dumps({"type": "keys", "keys": ["w"]}))
+            for _ in range(75):
+                assert json.loads(ws.recv(timeout=10))["type"] == "state"
+            process.kill()  # SIGKILL: no handler runs, the recorder never closes its file
+            process.wait(timeout=30)
+    finally:
+        _stop(process)
+    folder = out / "crash" / creds["participant"]
+    assert sorted(os.listdir(folder)) == [".01_solo.mcap.0.part", "participant.json"]
+    assert json.loads((folder / "participant.json").read_text())["trials"] == []
+    process = _serve(study_file, out, free_port(), "--no-warmup")
+    port = int(process.args[process.args.index("--port") + 1])
+    try:
+        assert wait_for(lambda: _get(f"http://127.0.0.1:{port}/api/study") is not None,
+                        timeout=60)
+        assert sorted(os.listdir(folder)) == ["01_solo.mcap", "participant.json"]
+        trajectory = read_trajectory(folder / "01_solo.mcap", allow_truncated=True)
+        assert 60 <= trajectory.num_steps <= 75 and trajectory.source == "human"
+        row = json.loads((folder / "participant.json").read_text())["trials"][0]
+        assert (row["index"], row["status"], row["recovered"], row["steps"]) == \
+            (0, "interrupted", True, trajectory.num_steps)
+        with connect(f"ws://127.0.0.1:{port}/ws") as ws:
+            ws.send(json.dumps({"type": "hello", **creds}))
+            welcome = json.loads(ws.recv(timeout=30))
+            assert welcome["type"] == "welcome" and welcome["next"] == 1
+    finally:
+        output = _stop(process)
+    assert "recovered " + creds["participant"] + "/01_solo.mcap" in output
+
+
+@pytest.mark.slow
+def test_a_bot_trial_starting_does_not_stall_another_participant(tmp_path):
+    """With numba's cache cleared, one participant plays while another starts a trial
+    beside the bot (a kind the first trial is not): the first's largest gap between two
+    states stays under 100 ms (the kernels compile in the warm-up, before serving; the
+    world is built in a worker thread)."""
+    import hashlib
+    import threading
+    from websockets.sync.client import connect
+    import urllib.request
+    study_file = tmp_path / "gap.toml"
+    study_file.write_text(f'[study]\nname = "gap"\n[[trials]]\nname = "solo"\n'
+                          f'probe = "{SOLO}"\nlength = 1800\n[[trials]]\nname = "bot"\n'
+                          f'task = "{BOT}"\ncoplayer = "bot"\ndropout = "half"\n'
+                          'length = 60\n')
+    out = tmp_path / "out"
+    # a participant who has played the first trial, as a restarted server finds them
+    key = "second-participant-key"
+    (out / "gap" / "p0100").mkdir(parents=True)
+    (out / "gap" / "p0100" / "participant.json").write_text(json.dumps(
+        {"participant": "p0100", "key_sha256": hashlib.sha256(key.encode()).hexdigest(),
+         "trials": [{"index": 0, "trial": "solo", "status": "completed"}]}))
+    (tmp_path / "numba").mkdir()  # an empty cache: every kernel compiles in this server
+    port = free_port()
+    process = _serve(study_file, out, port, env={"NUMBA_CACHE_DIR": os.fspath(tmp_path / "numba")})
+    try:
+        assert wait_for(lambda: _get(f"http://127.0.0.1:{port}/api/study") is not None,
+                        timeout=240)
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/api/participants",
+                                         method="POST")
+        first = json.loads(urllib.request.urlopen(request, timeout=10).read())
+        arrivals, stop = [], threading.Event()
+        with connect(f"ws://127.0.0.1:{port}/ws") as a:
+            a.send(json.dumps({"type": "hello", **first}))
+            while json.loads(a.recv(timeout=30))["type"] != "trial":
+                pass
+            a.send(json.dumps({"type": "start"}))
+
+            def read():
+                while not stop.is_set():
+                    if json.loads(a.recv(timeout=10))["type"] == "state":
+                        arrivals.append(time.perf_counter())
+            reader = threading.Thread(target=read, daemon=True)
+            reader.start()
+            time.sleep(1.0)  # the first participant's world steadily stepping
+            with connect(f"ws://127.0.0.1:{port}/ws") as b:
+                begin = time.perf_counter()
+                b.send(json.dumps({"type": "hello", "participant": "p0100", "key": key}))
+                seen = []
+                while not seen or seen[-1] != "trial":
+                    seen.append(json.loads(b.recv(timeout=60))["type"])
+                assert seen == ["welcome", "loading", "trial"]
+                b.send(json.dumps({"type": "start"}))
+                while json.loads(b.recv(timeout=30))["type"] != "trial_end":
+                    pass
+                time.sleep(0.3)
+                end = time.perf_counter()
+            stop.set()
+            reader.join(timeout=15)
+    finally:
+        output = _stop(process)
+    during = [t for t in arrivals if begin - 0.2 <= t <= end]
+    assert len(during) >= 30 * (end - begin) * 0.8, output  # the first went on playing
+    gaps = np.diff(during)
+    assert gaps.max() < 0.100, f"largest gap {gaps.max() * 1e3:.0f} ms\n{output}"
