@@ -1,7 +1,7 @@
 """Load on the study server: simulated participants over loopback WebSockets.
 
     python benchmarks/study_load.py [--participants 16] [--seconds 30] [--task four_goals]
-        [--coplayer bot] [--json results.json]
+        [--coplayer bot] [--max-playing N] [--server-nice N] [--json results.json]
 
 Starts the real server (`python -m goalcycle_suite.study serve`, uvicorn, on 127.0.0.1
 and a free port) with a generated study of one long trial, then connects
@@ -14,6 +14,11 @@ when it was due (its world's schedule at 30 steps per second). The clients also 
 the states they received. Then the clients leave, the server is stopped with SIGINT and
 every participant's recording is read back. Target: p99 lateness under 10 ms with 16
 participants. Everything is bounded: each wait has a timeout and the run ends by itself.
+
+The study's `max_playing` is --max-playing (default: as many as --participants, so
+that every one plays); participants beyond it are told they wait, and are counted as
+waiting, not measured. The banner gives the server's own niceness as the kernel reports
+it (it inherits this process's unless --server-nice sets it), and the load average.
 """
 
 from __future__ import annotations
@@ -52,14 +57,27 @@ def http(url: str, method: str = "GET", timeout: float = 10.0) -> dict:
 
 
 async def participant(base: str, ws_url: str, playing: asyncio.Event, stop: asyncio.Event,
-                      counts: dict, ready: list, seed: int) -> None:
+                      counts: dict, ready: list, seed: int, waiting: set) -> None:
     import websockets
     rng = random.Random(seed)
     creds = await asyncio.to_thread(http, base + "/api/participants", "POST")
     async with websockets.connect(ws_url, max_size=1 << 24) as ws:
         await ws.send(json.dumps({"type": "hello", **creds}))
-        while json.loads(await asyncio.wait_for(ws.recv(), 60))["type"] != "trial":
-            pass
+        while True:
+            try:
+                kind = json.loads(await asyncio.wait_for(ws.recv(), 60 if creds[
+                    "participant"] not in waiting else 1))["type"]
+            except asyncio.TimeoutError:
+                if stop.is_set():
+                    return
+                continue
+            if kind == "waiting":  # beyond the server's max_playing: not measured
+                waiting.add(creds["participant"])
+            elif kind == "trial":
+                if stop.is_set():  # a place freed by those leaving at the end
+                    return
+                waiting.discard(creds["participant"])
+                break
         await ws.send(json.dumps({"type": "start"}))
         ready.append(creds["participant"])
         counts[creds["participant"]] = 0
@@ -83,16 +101,20 @@ async def drive(base: str, ws_url: str, n: int, seconds: float) -> dict:
     playing, stop = asyncio.Event(), asyncio.Event()
     counts: dict = {}
     ready: list = []
-    tasks = [asyncio.create_task(participant(base, ws_url, playing, stop, counts, ready, k))
+    waiting: set = set()
+    tasks = [asyncio.create_task(participant(base, ws_url, playing, stop, counts, ready, k,
+                                             waiting))
              for k in range(n)]
     deadline = time.monotonic() + 120
-    while len(ready) < n:
+    while len(ready) + len(waiting) < n:
         if time.monotonic() > deadline or any(t.done() for t in tasks):
             for t in tasks:
                 if t.done() and t.exception():
                     raise t.exception()
-            raise RuntimeError(f"only {len(ready)} of {n} participants started")
+            raise RuntimeError(f"only {len(ready)} of {n} participants started "
+                               f"({len(waiting)} waiting)")
         await asyncio.sleep(0.1)
+    stuck = set(waiting)
     await asyncio.sleep(2.0)  # every world stepping
     await asyncio.to_thread(http, f"{base}/api/experimenter/stats/reset?token={TOKEN}", "POST")
     playing.set()
@@ -104,17 +126,19 @@ async def drive(base: str, ws_url: str, n: int, seconds: float) -> dict:
     stop.set()
     await asyncio.wait(tasks, timeout=30)
     states = [counts[p] for p in ready]
-    return {"stats": stats, "elapsed": elapsed, "states": states,
+    return {"stats": stats, "elapsed": elapsed, "states": states, "waiting": len(stuck),
             "errors": counts.get("errors", 0), "timeouts": counts.get("timeouts", 0)}
 
 
 def run(participants: int, seconds: float, task: str, coplayer: str, out: str,
-        nice: int | None = None) -> dict:
+        nice: int | None = None, max_playing: int | None = None) -> dict:
     length = int((seconds + 60) * 30)  # the trial outlasts the measurement
     study = Path(out) / "load.toml"
     dropout = '\ndropout = "half"' if coplayer != "none" else ""
-    study.write_text(f'[study]\nname = "load"\n[[trials]]\nname = "long"\ntask = "{task}"\n'
-                     f'coplayer = "{coplayer}"{dropout}\nlength = {length}\n')
+    cap = participants if max_playing is None else max_playing
+    study.write_text(f'[study]\nname = "load"\nmax_playing = {cap}\n[[trials]]\n'
+                     f'name = "long"\ntask = "{task}"\ncoplayer = "{coplayer}"{dropout}\n'
+                     f'length = {length}\n')
     port = free_port()
     base, ws_url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/ws"
     process = subprocess.Popen(
@@ -134,9 +158,12 @@ def run(participants: int, seconds: float, task: str, coplayer: str, out: str,
                     raise RuntimeError("the server did not start:\n" + (
                         process.stdout.read() if process.poll() is not None else ""))
                 time.sleep(0.3)
+        server_nice = _niceness(process.pid)
         cpu_before = _cpu_seconds(process.pid)
         result = asyncio.run(drive(base, ws_url, participants, seconds))
         result["server_cpu_seconds"] = _cpu_seconds(process.pid) - cpu_before
+        result["server_nice"] = server_nice
+        result["load_average"] = os.getloadavg()  # over the run, before the read-back
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=60)
         result["server_exit"] = process.returncode
@@ -149,9 +176,17 @@ def run(participants: int, seconds: float, task: str, coplayer: str, out: str,
     steps = [read_trajectory(f).num_steps for f in files]  # closed cleanly: no truncation
     result.update({"recordings": len(files), "recorded_steps": steps,
                    "participants": participants, "seconds": seconds, "task": task,
-                   "coplayer": coplayer, "cpus": os.cpu_count(),
-                   "load_average": os.getloadavg()})
+                   "coplayer": coplayer, "cpus": os.cpu_count(), "max_playing": cap,
+                   "caller_nice": os.getpriority(os.PRIO_PROCESS, 0)})
     return result
+
+
+def _niceness(pid: int) -> int | None:
+    """The process's niceness as the kernel has it (/proc/PID/stat's 19th field)."""
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -169,22 +204,26 @@ def main(argv=None) -> int:
     parser.add_argument("--task", default="four_goals")
     parser.add_argument("--coplayer", default="bot", choices=["none", "bot"])
     parser.add_argument("--server-nice", type=int, default=None,
-                        help="the server's --nice (its scheduling priority)")
+                        help="the server's --nice (its scheduling priority; default: this "
+                             "process's, which it inherits)")
+    parser.add_argument("--max-playing", type=int, default=None,
+                        help="the study's max_playing (default: --participants)")
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="study_load_") as out:
         result = run(args.participants, args.seconds, args.task, args.coplayer, out,
-                     args.server_nice)
-    result["server_nice"] = args.server_nice
+                     args.server_nice, args.max_playing)
     lateness = result["stats"]["lateness"]
     rate = [s / result["elapsed"] for s in result["states"]]
-    print(f"{args.participants} participants, {args.task} beside co-player "
-          f"{args.coplayer!r}, {result['elapsed']:.1f} s measured, "
-          f"{result['cpus']} CPUs, load average {result['load_average'][0]:.1f}, server "
-          f"nice {args.server_nice or 0}")
+    print(f"{args.participants} participants ({len(result['states'])} playing, "
+          f"{result['waiting']} waiting: max_playing {result['max_playing']}), {args.task} "
+          f"beside co-player {args.coplayer!r}, {result['elapsed']:.1f} s measured, "
+          f"{result['cpus']} CPUs, load average {result['load_average'][0]:.1f} (1 min), "
+          f"server nice {result['server_nice']} (this process's {result['caller_nice']})")
     print(f"step lateness: p50 {lateness['p50_ms']:.2f} ms, p99 {lateness['p99_ms']:.2f} ms, "
           f"max {lateness['max_ms']:.1f} ms over {lateness['samples']} steps "
-          f"({lateness['restarts']} schedule restarts); garbage collector: "
+          f"({lateness['restarts']} schedule restarts, largest gap between two steps of a "
+          f"world {lateness['max_gap_ms']:.0f} ms); garbage collector: "
           f"{lateness['gc_collections']} collections ({lateness['gc_full_collections']} "
           f"full), longest {lateness['gc_max_ms']:.1f} ms")
     print(f"states received per participant: {min(rate):.1f}-{max(rate):.1f} per second "
