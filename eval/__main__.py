@@ -205,6 +205,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from agent_mpo.process_settings import limit_blas_threads
     limit_blas_threads()  # agents act one observation at a time (this process only)
+    # Worker processes (eval.parallel.run_jobs, spawned) load OpenBLAS afresh and would
+    # start its default threads (5x slower acting on a busy 2-core machine): the one-thread
+    # setting reaches them through the environment they inherit.
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
     if args.command is None:
         parser.print_help(sys.stderr)
         parser.exit(2, "\npython -m eval: error: name a command: report or one of "
