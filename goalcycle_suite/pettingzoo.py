@@ -20,12 +20,14 @@ Bots. A co-player that `suite.load` drives with the expert bot is, here, an agen
   With every co-player a bot, the one agent "player_0" plays exactly the episodes of
   `suite.load(..., task_kwargs={"random": seed})` (tested). `coplayer="none"` leaves the
   focal player alone; replayed co-players (`coplayer="replay"`) are not offered.
-Observations. Each agent's own, from its own viewpoint, with the keys, shapes and dtypes
-  of the single-agent environment's: "lidar" (14, 14, 9) float32 from its own centre
-  (its own body excluded), "avatar" (3,) float32: the nearest other visible player in
-  its frame, "avatar_visible" () float32: whether some other player is visible,
-  "prev_reward" () float32: its reward of the step that led here. "player_0"'s are the
-  single-agent environment's observations.
+Observations. Each agent's own, from its own viewpoint, what the MEDAL agent's network
+  takes: "lidar" (14, 14, 9) float32 from its own centre (its own body excluded) and
+  "prev_reward" () float32: its reward of the step that led here. `privileged=True` adds
+  the PRIVILEGED readings (the paper's attention-loss target and mask, never an input;
+  for auxiliary losses): "avatar" (3,) float32, the nearest other visible player in its
+  frame, and "avatar_visible" () float32, whether some other player is visible. The keys,
+  shapes and dtypes are the single-agent environment's; "player_0"'s values are its
+  observations.
 Rewards. Each agent's game reward of the step, by the same rules for every player
   (`goalcycle_suite.rules.game`: each player is scored on its own goal entries).
 Dropout. The task's dropout scheme (`dropout`) hides and shows the co-players (players
@@ -60,7 +62,8 @@ from goalcycle_suite import suite
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks.goalcycle import validate_action
+from goalcycle_suite.tasks.goalcycle import (AGENT_OBSERVATIONS, PRIVILEGED_OBSERVATIONS,
+                                             validate_action)
 
 __all__ = ["GoalCycleParallelEnv", "parallel_env", "agent_name"]
 
@@ -85,14 +88,16 @@ class ExternalCoPlayer(CoPlayer):
         return self.action
 
 
-def _observation_space() -> spaces.Dict:
-    return spaces.Dict({
+def _observation_space(privileged: bool) -> spaces.Dict:
+    boxes = {
         "lidar": spaces.Box(0.0, 1.0, (dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
                             np.float32),
         "avatar": spaces.Box(-np.inf, np.inf, (3,), np.float32),
         "avatar_visible": spaces.Box(0.0, 1.0, (), np.float32),
         "prev_reward": spaces.Box(-np.inf, np.inf, (), np.float32),
-    })
+    }
+    names = AGENT_OBSERVATIONS + (PRIVILEGED_OBSERVATIONS if privileged else ())
+    return spaces.Dict({name: boxes[name] for name in names})
 
 
 def _task_params(task, task_kwargs: Mapping[str, Any]) -> TaskParams:
@@ -122,10 +127,16 @@ class GoalCycleParallelEnv(ParallelEnv):
 
     def __init__(self, params: TaskParams, *, seed=None, bots: Iterable[int] = (),
                  render_mode: str | None = None, render_size: tuple[int, int] = (240, 320),
-                 environment_kwargs: Mapping[str, Any] | None = None):
+                 environment_kwargs: Mapping[str, Any] | None = None,
+                 privileged: bool = False):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode={render_mode!r} is not one of "
                              f"{[None, *RENDER_MODES]}")
+        if not isinstance(privileged, (bool, np.bool_)):
+            raise ValueError(f"privileged={privileged!r}: expected True (add the privileged "
+                             f"readings {PRIVILEGED_OBSERVATIONS}) or False (only "
+                             f"{AGENT_OBSERVATIONS}, the agent's network inputs)")
+        self.privileged = bool(privileged)
         num_players = 1 + (params.num_coplayers if params.has_coplayers else 0)
         bots = tuple(bots)
         allowed = list(range(1, num_players))
@@ -150,7 +161,8 @@ class GoalCycleParallelEnv(ParallelEnv):
         self.possible_agents = [agent_name(p) for p in self._players]
         self.agents: list[str] = []
         self._player_of = dict(zip(self.possible_agents, self._players))
-        self._observation_space = {a: _observation_space() for a in self.possible_agents}
+        self._observation_space = {a: _observation_space(self.privileged)
+                                   for a in self.possible_agents}
         self._action_space = {a: spaces.Box(-1.0, 1.0, (5,), np.float64)
                               for a in self.possible_agents}
         self._rewards = np.zeros(num_players)
@@ -238,9 +250,11 @@ class GoalCycleParallelEnv(ParallelEnv):
     def _observations(self, timestep: dm_env.TimeStep) -> dict[str, dict[str, np.ndarray]]:
         task, physics = self._env.task, self._env.physics
         observations = {}
+        names = AGENT_OBSERVATIONS + (PRIVILEGED_OBSERVATIONS if self.privileged else ())
         for agent, player in zip(self.possible_agents, self._players):
-            observations[agent] = (dict(timestep.observation) if player == 0
-                                   else task.player_observation(physics, player))
+            observation = (timestep.observation if player == 0
+                           else task.player_observation(physics, player))
+            observations[agent] = {name: observation[name] for name in names}
         return observations
 
     def _infos(self) -> dict[str, dict[str, Any]]:
@@ -265,9 +279,12 @@ class GoalCycleParallelEnv(ParallelEnv):
 
 
 def parallel_env(task: str | TaskParams = "five_goals", *, seed=None, bots: Iterable[int] = (),
-                 render_mode: str | None = None, **task_kwargs) -> GoalCycleParallelEnv:
+                 render_mode: str | None = None, privileged: bool = False,
+                 **task_kwargs) -> GoalCycleParallelEnv:
     """A `GoalCycleParallelEnv` for a registered task name (or a `TaskParams`), with any
     `TaskParams` field overridden through `task_kwargs` (e.g. num_coplayers, dropout,
-    episode_length); see the module's doc for agents, bots, dropout and episode ends."""
+    episode_length); see the module's doc for agents, bots, dropout and episode ends.
+    Agents observe "lidar" and "prev_reward"; `privileged=True` adds the PRIVILEGED
+    "avatar" and "avatar_visible" readings (a loss target, never the agent's input)."""
     return GoalCycleParallelEnv(_task_params(task, task_kwargs), seed=seed, bots=bots,
-                                render_mode=render_mode)
+                                render_mode=render_mode, privileged=privileged)

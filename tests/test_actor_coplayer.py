@@ -65,7 +65,7 @@ def test_actor_sees_its_own_observations_in_the_environments_format():
 
 
 def test_player_observation_is_the_pettingzoo_agents_observation_and_player_0s_the_envs():
-    env = parallel_env("four_goals", seed=3, episode_length=10)
+    env = parallel_env("four_goals", seed=3, episode_length=10, privileged=True)
     observations, _ = env.reset()
     for _ in range(5):
         observations, *_ = env.step({a: np.array([1.0, 0.0, 0.2, 0.0, 0.0])
@@ -91,7 +91,8 @@ def test_an_actor_coplayer_plays_the_episode_a_pettingzoo_agent_with_that_actor_
     ours = _positions(env)
     env.close()
 
-    penv = parallel_env("five_goals", seed=11, episode_length=length)
+    # The actor co-player gets the player's whole observation: privileged, as here.
+    penv = parallel_env("five_goals", seed=11, episode_length=length, privileged=True)
     observations, _ = penv.reset()
     actor = ScriptedActor()
     actor_observe_first = True

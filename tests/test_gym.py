@@ -19,9 +19,10 @@ from goalcycle_suite.vector import VectorEnv
 ID = "GoalCycle3D/five_goals-v0"
 
 
-def _same_obs(a, b):
-    assert set(a) == set(b)
-    for name in a:
+def _same_obs(a, b, names=("lidar", "prev_reward")):
+    """a (the Gymnasium observation) holds exactly `names`, each equal to b's."""
+    assert set(a) == set(names)
+    for name in names:
         assert np.array_equal(a[name], b[name]), name
 
 
@@ -36,9 +37,11 @@ def test_spaces():
     env = gymnasium.make(ID, seed=0)
     space = env.observation_space
     assert isinstance(space, gymnasium.spaces.Dict)
+    # By default a policy gets what the agent's network takes, not the privileged AVATAR.
+    assert set(space.spaces) == {"lidar", "prev_reward"}
     assert space["lidar"].shape == (14, 14, 9) and space["lidar"].dtype == np.float32
     assert space["lidar"].low.min() == 0.0 and space["lidar"].high.max() == 1.0
-    assert space["avatar"].shape == (3,)
+    assert gymnasium.spaces.flatdim(space) == 14 * 14 * 9 + 1
     assert isinstance(env.action_space, gymnasium.spaces.Box)
     assert env.action_space.shape == (5,)
     assert (env.action_space.low == -1).all() and (env.action_space.high == 1).all()
@@ -47,8 +50,40 @@ def test_spaces():
     env.close()
 
 
-def test_passes_gymnasium_env_checker():
-    env = gymnasium.make(ID, seed=0, episode_length=30)
+def test_privileged_readings_only_when_asked_for():
+    env = gymnasium.make(ID, seed=0, privileged=True)
+    space = env.observation_space
+    assert set(space.spaces) == {"lidar", "prev_reward", "avatar", "avatar_visible"}
+    assert space["avatar"].shape == (3,) and space["avatar_visible"].high == 1.0
+    single = suite.load("goalcycle", "five_goals", task_kwargs={"random": 0})
+    obs, _ = env.reset()
+    assert space.contains(obs)
+    _same_obs(obs, single.reset().observation, names=tuple(space.spaces))
+    action = np.full(5, 0.3)
+    obs, *_ = env.step(action)
+    _same_obs(obs, single.step(action).observation, names=tuple(space.spaces))
+    env.close()
+    plain = gymnasium.make(ID, seed=0)
+    obs, _ = plain.reset()
+    assert set(obs) == {"lidar", "prev_reward"}
+    plain.close()
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match=r"privileged=.*expected True .* or False"):
+            gymnasium.make(ID, privileged=bad)
+    with pytest.raises(ValueError, match=r"privileged="):
+        gymnasium.make_vec(ID, num_envs=2, vectorization_mode="vector_entry_point",
+                           privileged="no")
+    envs = gymnasium.make_vec(ID, num_envs=2, vectorization_mode="vector_entry_point",
+                              privileged=True)
+    obs, _ = envs.reset(seed=0)
+    assert set(obs) == {"lidar", "prev_reward", "avatar", "avatar_visible"}
+    assert obs["avatar"].shape == (2, 3) and envs.observation_space.contains(obs)
+    envs.close()
+
+
+@pytest.mark.parametrize("privileged", [False, True])
+def test_passes_gymnasium_env_checker(privileged):
+    env = gymnasium.make(ID, seed=0, episode_length=30, privileged=privileged)
     with warnings.catch_warnings():
         # The AVATAR offset and the reward are unbounded Boxes, which the checker notes.
         warnings.filterwarnings("ignore", message=".*infinity.*")

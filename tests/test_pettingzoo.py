@@ -31,10 +31,37 @@ def _world(yaw, offset):
     {"num_coplayers": 3, "dropout": "probabilistic", "dropout_probability": 0.05,
      "bots": (2,)},
     {"coplayer": "none"},
+    {"num_coplayers": 2, "privileged": True},
 ])
 def test_passes_the_parallel_api_test(kwargs):
     env = parallel_env("five_goals", seed=0, episode_length=60, **kwargs)
     parallel_api_test(env, num_cycles=100)
+
+
+def test_agents_observe_only_the_networks_inputs_unless_asked_for_the_privileged_ones():
+    plain = parallel_env("five_goals", seed=1, num_coplayers=2, episode_length=20)
+    privileged = parallel_env("five_goals", seed=1, num_coplayers=2, episode_length=20,
+                              privileged=True)
+    for agent in plain.possible_agents:
+        assert set(plain.observation_space(agent).spaces) == {"lidar", "prev_reward"}
+        assert set(privileged.observation_space(agent).spaces) == {
+            "lidar", "prev_reward", "avatar", "avatar_visible"}
+    a, _ = plain.reset()
+    b, _ = privileged.reset()
+    rng = np.random.default_rng(5)
+    while plain.agents:
+        for agent in plain.agents:
+            assert set(a[agent]) == {"lidar", "prev_reward"}
+            assert plain.observation_space(agent).contains(a[agent])
+            assert privileged.observation_space(agent).contains(b[agent])
+            for name in ("lidar", "prev_reward"):  # the same world, the same readings
+                np.testing.assert_array_equal(a[agent][name], b[agent][name])
+        actions = _random_actions(plain, rng)
+        a, *_ = plain.step(actions)
+        b, *_ = privileged.step(actions)
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match=r"privileged=.*expected True .* or False"):
+            parallel_env("five_goals", privileged=bad)
 
 
 def test_agents_observations_and_spaces():
@@ -53,7 +80,8 @@ def test_agents_observations_and_spaces():
 
 
 def test_each_agent_observes_from_its_own_viewpoint():
-    env = parallel_env("five_goals", seed=2, num_coplayers=1, episode_length=200)
+    env = parallel_env("five_goals", seed=2, num_coplayers=1, episode_length=200,
+                       privileged=True)
     observations, _ = env.reset()
     rng = np.random.default_rng(1)
     task = env.task
@@ -130,7 +158,8 @@ def test_the_time_limit_truncates_every_agent():
 
 
 def test_dropout_hides_coplayers_from_the_others_but_they_stay_agents():
-    env = parallel_env("five_goals", seed=4, num_coplayers=2, dropout="full", episode_length=30)
+    env = parallel_env("five_goals", seed=4, num_coplayers=2, dropout="full", episode_length=30,
+                       privileged=True)
     observations, infos = env.reset()
     rng = np.random.default_rng(3)
     while env.agents:
@@ -179,7 +208,7 @@ def test_the_same_seed_gives_the_same_episode():
 
 def test_with_every_coplayer_a_bot_the_focal_agent_plays_suite_loads_episode():
     env = parallel_env("complex_four_goals", seed=7, num_coplayers=2, bots=(1, 2),
-                       episode_length=80)
+                       episode_length=80, privileged=True)
     assert env.possible_agents == ["player_0"]
     single = suite.load("goalcycle", "complex_four_goals",
                         task_kwargs={"random": 7, "num_coplayers": 2, "episode_length": 80})

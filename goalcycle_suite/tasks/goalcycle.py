@@ -28,6 +28,12 @@ from goalcycle_suite.rules import dropout, game, geometry
 _TAU = 2 * np.pi
 
 ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
+# What a policy observes (the MEDAL network's only inputs) and what only the environment
+# knows: the AVATAR reading and its visibility flag are PRIVILEGED (the paper's training
+# target for the attention loss, never an input). The Gymnasium and PettingZoo interfaces
+# give AGENT_OBSERVATIONS unless asked for the privileged ones too.
+AGENT_OBSERVATIONS = ("lidar", "prev_reward")
+PRIVILEGED_OBSERVATIONS = ("avatar", "avatar_visible")
 
 
 def validate_action(action) -> np.ndarray:
