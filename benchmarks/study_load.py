@@ -56,11 +56,25 @@ def http(url: str, method: str = "GET", timeout: float = 10.0) -> dict:
         return json.loads(response.read())
 
 
+async def sign_up(base: str, attempts: int = 60) -> dict:
+    """A new participant; a refused sign-up (HTTP 429: the server lets 30 in at once, 2 a
+    second after that) is tried again after its Retry-After, as the page does."""
+    import urllib.error
+    for _ in range(attempts):
+        try:
+            return await asyncio.to_thread(http, base + "/api/participants", "POST")
+        except urllib.error.HTTPError as error:
+            if error.code != 429:
+                raise
+            await asyncio.sleep(float(error.headers.get("Retry-After", 1)) + random.random())
+    raise RuntimeError(f"sign-up refused {attempts} times")
+
+
 async def participant(base: str, ws_url: str, playing: asyncio.Event, stop: asyncio.Event,
                       counts: dict, ready: list, seed: int, waiting: set) -> None:
     import websockets
     rng = random.Random(seed)
-    creds = await asyncio.to_thread(http, base + "/api/participants", "POST")
+    creds = await sign_up(base)
     async with websockets.connect(ws_url, max_size=1 << 24) as ws:
         await ws.send(json.dumps({"type": "hello", **creds}))
         while True:
@@ -105,7 +119,7 @@ async def drive(base: str, ws_url: str, n: int, seconds: float) -> dict:
     tasks = [asyncio.create_task(participant(base, ws_url, playing, stop, counts, ready, k,
                                              waiting))
              for k in range(n)]
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 120 + n / 2.0  # sign-ups beyond 30 come 2 a second
     while len(ready) + len(waiting) < n:
         if time.monotonic() > deadline or any(t.done() for t in tasks):
             for t in tasks:

@@ -59,6 +59,15 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _autogroup() -> bool:
+    """Whether Linux's autogroup scheduling is on (CPU shares per session first)."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return f.read().strip() == "1"
+    except OSError:
+        return False
+
+
 def serve(args) -> int:
     study = load_study(args.study)
     out = args.out if args.out is not None else (study.out or DEFAULT_OUT)
@@ -71,6 +80,12 @@ def serve(args) -> int:
             os.setpriority(os.PRIO_PROCESS, 0, args.nice)
         except OSError as error:
             print(f"warning: --nice {args.nice}: {error}", file=sys.stderr)
+        if _autogroup():
+            print(f"note: --nice {args.nice} counts only against this terminal session's "
+                  "other processes: the kernel shares the CPUs between sessions first "
+                  "(sched_autogroup_enabled = 1); to raise the session's own share, "
+                  "run `echo -10 | sudo tee /proc/$$/autogroup` in it before serving "
+                  "(docs/studies.md, Load)", file=sys.stderr, flush=True)
     token = os.environ.get("GOALCYCLE_STUDY_TOKEN") or None
     app = create_app(study, out, token=token, warmup=not args.no_warmup)
     server = app.state.study_server
