@@ -245,6 +245,14 @@ def test_held_keys_do_not_carry_into_the_next_round(tmp_path, browser):
         wait_until(lambda: driver.execute_script("return window.study.done"), timeout=30)
         participant = driver.execute_script("return window.study.participant.participant")
         assert driver.execute_script("return window.study.errors") == []
+        # the experimenter's page shows the schedule restarts and each trial's largest gap
+        driver.get(base + "/experimenter?token=browser-test-token")
+        wait_until(lambda: driver.execute_script("return window.experimenter?.refreshed"))
+        stats = driver.find_element(By.ID, "stats").text
+        assert "schedule restarts" in stats and "largest gap between two steps" in stats
+        gaps = [row.find_elements(By.TAG_NAME, "td")[11].text
+                for row in driver.find_elements(By.CSS_SELECTOR, "#trials tbody tr")]
+        assert len(gaps) == 2 and all(g.endswith(" ms") and float(g[:-3]) > 30 for g in gaps)
     finally:
         process.terminate()
         process.communicate(timeout=30)

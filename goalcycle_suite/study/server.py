@@ -9,10 +9,14 @@ Routes:
   POST /api/participants      a new participant: {"participant": "p0001", "key": "..."}
   GET  /api/me                the participant's own progress (X-Participant-Key header)
   WS   /ws                    the game (goalcycle_suite.study.protocol)
-  GET  /experimenter?token=   the experimenter's page
+  GET  /experimenter?token=   the experimenter's page (its token only from the address)
   GET  /api/experimenter/participants, /api/experimenter/stats,
       /api/experimenter/recordings/{participant}/{file}     (the token: ?token= or
       "Authorization: Bearer TOKEN")
+
+Sign-up (POST /api/participants) is refused to another site's page (its Origin), any
+request body is at most BODY_LIMIT bytes, and a refused sign-up (HTTP 429) says when to
+retry (Retry-After).
 
 Output: <out>/<study name>/<participant>/NN_<trial>.mcap, one file per trial, and
 participant.json (progress and per-trial results; the key only as its SHA-256). A server
@@ -207,7 +211,10 @@ class Registry:
                     index = int(match["name"].split("_", 1)[0]) - 1
                 target = free_path(folder, match["name"], own=part)
                 os.replace(part, target)
-                summary = trial_summary(os.fspath(target))
+                try:
+                    summary = trial_summary(os.fspath(target))
+                except Exception as error:  # noqa: BLE001 - the file is kept and listed
+                    summary = {"steps": int(trajectory.num_steps), "error": str(error)[:200]}
                 started = datetime.datetime.fromtimestamp(
                     target.stat().st_mtime, datetime.timezone.utc).isoformat(
                         timespec="seconds")
@@ -323,7 +330,7 @@ class Phases:
 
 class Places:
     """At most `capacity` worlds built or playing at once; the rest wait in turn (FIFO).
-    `take()` gives a place at once or None; `queue()` a future that is done when a place
+    `take()` gives a place at once (True) or not; `queue()` a future that is done when a place
     is handed over; `release()` hands a freed place to the first waiter."""
 
     def __init__(self, capacity: int):
@@ -576,13 +583,13 @@ class Connection:
                 self._playing = False
                 self.keys = frozenset()
             recorded = world.close()
+            self._release_place()  # the world is closed: the next in line may build theirs
             timing = _timing(participant.current)
-            self.world = None
-            self._release_place()
             summary = await asyncio.to_thread(trial_summary, recorded)
             summary["coplayer_score"] = _coplayer_score(world)
             row = participant.finish_trial(index, trial, "completed", recorded, summary,
                                            started, timing)
+            self.world = None  # only now: a session ended while reading back still lists it
             del world
             self.server.world_closed()
             await self.send({"type": "trial_end", "index": index, "score": row["score"],
