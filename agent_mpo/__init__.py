@@ -2,6 +2,12 @@
 
     python agent_mpo/run.py --preset cpu --logdir runs/medal      # train
     actor = agent_mpo.load_actor("runs/medal")                     # evaluate
+    actor = agent_mpo.pretrained()                                 # the best shipped agent
+
+Acting modes: `pretrained()` samples its actions (deterministic=False), the mode of every
+CT figure in the README (agent_mpo.held_out_ct's "sampled_actions"); `load_actor`,
+`actor_factory`, `CheckpointActors` and `expert_coplayer` act with the policy's mean
+unless told deterministic=False, as python -m eval's report and the human studies do.
 """
 
 from __future__ import annotations
@@ -40,9 +46,12 @@ def load_params(path: str):
 
 
 def load_actor(path: str, deterministic: bool = True, seed: int = 0):
-    """An evaluation actor (observe_first, select_action, observe) for a checkpoint or logdir.
+    """An evaluation actor (observe_first, select_action, observe) for an exported agent,
+    a checkpoint or a logdir.
 
-    deterministic=True acts with the Gaussian's mean; False samples as in training.
+    deterministic=True (the default: the mode of python -m eval and the human studies)
+    acts with the Gaussian's mean; False samples as in training, from a generator seeded
+    with `seed`: the mode of the README's CT figures and of `pretrained()`.
     It acts fastest with one BLAS thread, which is the caller's to set
     (agent_mpo.process_settings.limit_blas_threads, or `with one_blas_thread():`).
     """
@@ -52,7 +61,9 @@ def load_actor(path: str, deterministic: bool = True, seed: int = 0):
 
 
 def actor_factory(path: str, deterministic: bool = True):
-    """A `make_actor(env)` for goalcycle_suite.metrics.measure_ct: loads the checkpoint once.
+    """A `make_actor(env, seed=0)` for goalcycle_suite.metrics.measure_ct: loads the agent
+    (an export, a checkpoint or a logdir's newest) once. deterministic=True (default) acts
+    with the mean; agent_mpo.held_out_ct measures both modes, sampled actors with seed 0.
     One BLAS thread is the caller's to set, as for load_actor."""
     from agent_mpo.actor import Actor
     networks, params = load_params(path)
@@ -97,7 +108,8 @@ def belief_of(actor, snapshot, neurons=()):
 
 
 def expert_coplayer(path: str, deterministic: bool = True):
-    """A co-player driven by the agent of a checkpoint file or logdir, acting on that
+    """A co-player driven by the agent of an exported agent, a checkpoint file or a
+    logdir (with the policy's mean unless deterministic=False), acting on that
     player's own observations (`goalcycle_suite.coplayers.ActorCoPlayer`):
 
         task_kwargs={"coplayer_controllers": [agent_mpo.expert_coplayer("runs/medal")]}
@@ -109,10 +121,25 @@ def expert_coplayer(path: str, deterministic: bool = True):
     from goalcycle_suite.coplayers import ActorCoPlayer
     if not os.path.exists(os.fspath(path)):
         raise ValueError(f"expert_coplayer: path={os.fspath(path)!r} does not exist; expected "
-                         "an agent checkpoint file (checkpoint_*.safetensors) or a training "
-                         "logdir")
+                         "an exported agent (agent.safetensors or its folder), an agent "
+                         "checkpoint file (checkpoint_*.safetensors) or a training logdir")
     return ActorCoPlayer(CheckpointActors(path, deterministic))
 
 
+def pretrained(name: str = "best", deterministic: bool = False, seed: int = 0):
+    """The actor of a shipped agent (results/index.json; `pretrained_names()`), by
+    default the best one, sampling its actions (seeded by `seed`) as its README figures
+    were measured; deterministic=True acts with the policy's mean."""
+    from agent_mpo.pretrained import pretrained as _pretrained
+    return _pretrained(name, deterministic=deterministic, seed=seed)
+
+
+def pretrained_names() -> list[str]:
+    """The names `pretrained` takes: "best", then every shipped agent's."""
+    from agent_mpo.pretrained import pretrained_names as _names
+    return _names()
+
+
 __all__ = ["ABLATIONS", "PRESETS", "MPOConfig", "get_config", "load_actor", "load_params",
-           "actor_factory", "expert_coplayer", "CheckpointActors", "belief_of"]
+           "actor_factory", "expert_coplayer", "CheckpointActors", "belief_of", "pretrained",
+           "pretrained_names"]

@@ -10,7 +10,7 @@ their predictions), the MPO dual variables (the E-step and action-penalty temper
 and the mean and stddev KL multipliers, so that a run warm-started from it goes on with
 its constraints where they were) and the learner's step, 5.7 MB in float32. It is a
 safetensors file (arrays only, nothing is unpickled) whose metadata carries the
-configuration, the step counters, the source checkpoint's name, the stored dtype and a
+configuration, the step counters and training time, the source checkpoint's name, the stored dtype and a
 SHA-256 digest of the arrays; it is written atomically.
 
 Everything that loads an agent (agent_mpo.load_actor, actor_factory, CheckpointActors,
@@ -83,8 +83,11 @@ def write(path: str, state, config: MPOConfig, counters: dict[str, Any],
         arrays = {k: (v.astype(dtype) if k.startswith("['params']")
                       and np.issubdtype(v.dtype, np.floating) else v)
                   for k, v in arrays.items()}
-    counters = {k: int(counters[k]) for k in ("env_steps", "episodes", "ct_steps")
-                if k in counters}
+    # The step counters (a warm start's counts go on from them) and the training time.
+    counters = {**{k: int(counters[k]) for k in ("env_steps", "episodes", "ct_steps")
+                   if k in counters},
+                **({"wall_seconds": float(counters["wall_seconds"])}
+                   if "wall_seconds" in counters else {})}
     metadata = {"format": FORMAT, "config": json.dumps(config.to_json()),
                 "counters": json.dumps(counters), "dtype": dtype,
                 "source": os.path.basename(source) if source else "",

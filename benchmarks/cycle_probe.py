@@ -161,7 +161,8 @@ def probe(episodes: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("path", help="a run's logdir or a checkpoint file")
+    parser.add_argument("path", help="a run's logdir, a checkpoint file or an exported agent "
+                                     "(its file or folder)")
     parser.add_argument("--worlds", type=int, default=16, help="held-out worlds (default 16)")
     parser.add_argument("--first-seed", type=int, default=HELD_OUT_SEED_MIN)
     parser.add_argument("--out", help="JSON file to write (default: print only)")

@@ -72,8 +72,9 @@ def summarise(episodes: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("paths", nargs="+", help="logdirs (their newest good checkpoint) or "
-                                                 "checkpoint files, all of one setting")
+    parser.add_argument("paths", nargs="+", help="logdirs (their newest good checkpoint), "
+                                                 "checkpoint files or exported agents, all "
+                                                 "of one setting")
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--first-seed", type=int, default=HELD_OUT_SEED_MIN)
     parser.add_argument("--out", default=None, help="also write the figures as JSON")
@@ -82,17 +83,16 @@ def main(argv=None) -> int:
         parser.error(f"--seeds={args.seeds} must be >= 1")
     missing = [p for p in args.paths if not os.path.exists(p)]
     if missing:
-        parser.error(f"no such checkpoint or logdir: {missing}")
-    from agent_mpo import actor_factory, checkpoint
+        parser.error(f"no such checkpoint, logdir or exported agent: {missing}")
+    from agent_mpo import actor_factory, checkpoint, export
     from agent_mpo.process_settings import one_blas_thread
     from goalcycle_suite.bots.baselines import BASELINES
 
     def config_of(path):
-        directory = path if os.path.isdir(path) else os.path.dirname(path)
-        config = checkpoint.latest_config(directory)
-        if config is None:
-            raise SystemExit(f"{path}: no config.json beside it")
-        return config
+        try:  # a logdir's newest good checkpoint, a checkpoint file or an exported agent
+            return export.resolve(path)[1]["config"]
+        except (checkpoint.CheckpointError, FileNotFoundError) as error:
+            raise SystemExit(f"{path}: not an agent ({error})")
 
     config = config_of(args.paths[0])
     kwargs = {**config.task_kwargs(), "coplayer": "bot", "dropout": "no"}

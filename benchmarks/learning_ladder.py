@@ -57,12 +57,13 @@ def solo_scores(logdir: str, seeds: list[int]) -> tuple[float, float]:
     """(the agent's mean score, the bot's) alone in the stage's held-out worlds."""
     import numpy as np
 
-    from agent_mpo import actor_factory, checkpoint
+    from agent_mpo import actor_factory, export
     from goalcycle_suite.bots.baselines import PrivilegedActor
     from goalcycle_suite.bots.expert import ExpertBot
     from goalcycle_suite.metrics import run_episode
 
-    config = checkpoint.latest_config(logdir)
+    # A stage's logdir (its newest good checkpoint) or a shipped stage's exported agent.
+    config = export.resolve(logdir)[1]["config"]
     kwargs = {**config.task_kwargs(), "coplayer": "none"}
     make_agent = actor_factory(logdir, deterministic=False)
     agent = [run_episode(make_agent, config.task, s, kwargs)[0] for s in seeds]
