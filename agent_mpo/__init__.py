@@ -130,13 +130,13 @@ def pretrained(name: str = "best", deterministic: bool = False, seed: int = 0):
     """The actor of a shipped agent (results/index.json; `pretrained_names()`), by
     default the best one, sampling its actions (seeded by `seed`) as its README figures
     were measured; deterministic=True acts with the policy's mean."""
-    from agent_mpo.pretrained import pretrained as _pretrained
+    from agent_mpo.shipped import pretrained as _pretrained
     return _pretrained(name, deterministic=deterministic, seed=seed)
 
 
 def pretrained_names() -> list[str]:
     """The names `pretrained` takes: "best", then every shipped agent's."""
-    from agent_mpo.pretrained import pretrained_names as _names
+    from agent_mpo.shipped import pretrained_names as _names
     return _names()
 
 

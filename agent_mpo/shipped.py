@@ -17,9 +17,9 @@ what was privileged in training) and names the best: the highest held-out CT wit
 sampled actions, the mode of the README's headline figures. results/README.md and every
 AGENT.md are made from index.json:
 
-    python -m agent_mpo.pretrained --build     # rewrites index.json, README.md, AGENT.md
-    python -m agent_mpo.pretrained --check     # exits 1 naming a file out of date
-    python -m agent_mpo.pretrained             # lists the agents
+    python -m agent_mpo.shipped --build     # rewrites index.json, README.md, AGENT.md
+    python -m agent_mpo.shipped --check     # exits 1 naming a file out of date
+    python -m agent_mpo.shipped             # lists the agents
 
 Acting modes: `pretrained()` samples its actions (deterministic=False, seeded by `seed`),
 as training does and as every CT figure in the README was measured (agent_mpo.held_out_ct's
@@ -65,7 +65,7 @@ def load_index(results: str | None = None) -> dict[str, Any]:
     path = os.path.join(_results(results), INDEX)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no index of pretrained agents (a clone of the "
-                                "repository has it; python -m agent_mpo.pretrained --build "
+                                "repository has it; python -m agent_mpo.shipped --build "
                                 "writes it)")
     return _read_json(path)
 
@@ -295,7 +295,7 @@ def render_readme(index: dict[str, Any]) -> str:
     lines = [
         "# Pretrained agents",
         "",
-        "Made from `index.json` by `python -m agent_mpo.pretrained --build`; do not edit.",
+        "Made from `index.json` by `python -m agent_mpo.shipped --build`; do not edit.",
         "Each folder holds the agent's export (`agent.safetensors`: online parameters, "
         "dual variables and step counts, float32), its model card (`AGENT.md`), its "
         "training log and figures and its held-out CT files.",
@@ -330,7 +330,7 @@ def render_card(item: dict[str, Any], index: dict[str, Any]) -> str:
     parent = item["parent"]
     best = " (the best shipped agent)" if item["name"] == index["best"] else ""
     lines = [f"# {item['name']}{best}", "", item["summary"], "",
-             "Made from `../index.json` by `python -m agent_mpo.pretrained --build`; do not "
+             "Made from `../index.json` by `python -m agent_mpo.shipped --build`; do not "
              "edit.", "",
              "```python", "import agent_mpo",
              f"actor = agent_mpo.pretrained({item['name']!r})   # samples its actions; "
