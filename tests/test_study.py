@@ -791,24 +791,21 @@ def test_kill_9_loses_at_most_the_last_flush(tmp_path):
     folder = out / "crash" / creds["participant"]
     assert sorted(os.listdir(folder)) == [".01_solo.mcap.0.part", "participant.json"]
     assert json.loads((folder / "participant.json").read_text())["trials"] == []
-    process = _serve(study_file, out, free_port(), "--no-warmup")
-    port = int(process.args[process.args.index("--port") + 1])
-    try:
-        assert wait_for(lambda: _get(f"http://127.0.0.1:{port}/api/study") is not None,
-                        timeout=60)
-        assert sorted(os.listdir(folder)) == ["01_solo.mcap", "participant.json"]
-        trajectory = read_trajectory(folder / "01_solo.mcap", allow_truncated=True)
-        assert 60 <= trajectory.num_steps <= 75 and trajectory.source == "human"
-        row = json.loads((folder / "participant.json").read_text())["trials"][0]
-        assert (row["index"], row["status"], row["recovered"], row["steps"]) == \
-            (0, "interrupted", True, trajectory.num_steps)
-        with connect(f"ws://127.0.0.1:{port}/ws") as ws:
-            ws.send(json.dumps({"type": "hello", **creds}))
-            welcome = json.loads(ws.recv(timeout=30))
-            assert welcome["type"] == "welcome" and welcome["next"] == 1
-    finally:
-        output = _stop(process)
-    assert "recovered " + creds["participant"] + "/01_solo.mcap" in output
+    # started again on the same folder (in this process: the same code as `serve`)
+    app = create_app(load_study(study_file), out, token=TOKEN, warmup=False)
+    assert sorted(os.listdir(folder)) == ["01_solo.mcap", "participant.json"]
+    trajectory = read_trajectory(folder / "01_solo.mcap", allow_truncated=True)
+    assert 60 <= trajectory.num_steps <= 75 and trajectory.source == "human"
+    np.testing.assert_array_equal(trajectory.actions[-30:, 0], 1.0)  # W, as played
+    row = json.loads((folder / "participant.json").read_text())["trials"][0]
+    assert (row["index"], row["status"], row["recovered"], row["steps"]) == \
+        (0, "interrupted", True, trajectory.num_steps)
+    assert [r["file"] for r in app.state.study_server.recovered] == ["01_solo.mcap"]
+    with TestClient(app) as c:
+        with c.websocket_connect("/ws") as ws:
+            ws.send_json({"type": "hello", **creds})
+            welcome, loading = ws.receive_json(), ws.receive_json()
+            assert welcome["next"] == 1 and loading["trial"]["name"] == "again"
 
 
 @pytest.mark.slow

@@ -9,6 +9,7 @@ appears with source "human". Skipped where the browser is missing, except in CI.
 from __future__ import annotations
 
 import colorsys
+import contextlib
 import io
 import json
 import os
@@ -268,15 +269,19 @@ def test_held_keys_do_not_carry_into_the_next_round(tmp_path, browser):
 
 def test_a_refused_sign_up_waits_and_retries_by_itself(tmp_path, browser):
     """Sign-ups beyond the server's limit (HTTP 429): the page says to wait, tries again
-    by itself, and never stores the error as the participant, also across a reload."""
+    by itself, and never stores the error as the participant, also across a reload. Then
+    every place is taken (max_playing = 1): the page shows the line, and the round loads
+    by itself once the place frees up."""
     import threading
     import urllib.error
     import urllib.request
     from selenium.webdriver.common.by import By
+    from websockets.sync.client import connect
     process, base, out = start_server(
-        tmp_path, f'[study]\nname = "crowd"\nconsent = "Agree?"\n[[trials]]\n'
-        f'name = "solo"\nprobe = "{PROBE}"\nlength = 30\n', "crowd")
+        tmp_path, f'[study]\nname = "crowd"\nconsent = "Agree?"\nmax_playing = 1\n'
+        f'[[trials]]\nname = "solo"\nprobe = "{PROBE}"\nlength = 30\n', "crowd")
     crowd, refused = threading.Event(), []
+    held_place = contextlib.ExitStack()
 
     def sign_up_many():  # other people signing up, faster than the server lets them
         while not crowd.is_set():
@@ -296,6 +301,13 @@ def test_a_refused_sign_up_waits_and_retries_by_itself(tmp_path, browser):
         wait_until(lambda: driver.find_element(By.ID, "agree").is_displayed())
         assert driver.execute_script("return localStorage.getItem('goalcycle_study:crowd')") \
             is None
+        # someone else holds the one place (their world built, not started)
+        holder = json.loads(urllib.request.urlopen(urllib.request.Request(
+            base + "/api/participants", method="POST"), timeout=10).read())
+        place = held_place.enter_context(connect(base.replace("http", "ws") + "/ws"))
+        place.send(json.dumps({"type": "hello", **holder}))
+        while json.loads(place.recv(timeout=30))["type"] != "trial":
+            pass
         others = threading.Thread(target=sign_up_many, daemon=True)
         others.start()
         wait_until(lambda: 429 in refused)
@@ -307,6 +319,11 @@ def test_a_refused_sign_up_waits_and_retries_by_itself(tmp_path, browser):
             is None
         crowd.set()
         others.join(timeout=10)
+        wait_until(lambda: phase(driver) == "waiting", timeout=60)
+        text = driver.find_element(By.ID, "overlay-text").text
+        assert "Every place is taken" in text and "You are next" in text, text
+        assert driver.find_element(By.ID, "overlay").is_displayed()
+        held_place.close()  # the place frees up: the page's round loads by itself
         wait_until(lambda: phase(driver) == "ready", timeout=60)
         saved = json.loads(driver.execute_script(
             "return localStorage.getItem('goalcycle_study:crowd')"))
@@ -318,6 +335,7 @@ def test_a_refused_sign_up_waits_and_retries_by_itself(tmp_path, browser):
         assert driver.execute_script("return window.study.participant") == saved
     finally:
         crowd.set()
+        held_place.close()
         process.terminate()
         process.communicate(timeout=30)
     assert (out / saved["participant"] / "participant.json").exists()
