@@ -208,3 +208,14 @@ def test_held_out_ct_evaluates_an_export_in_its_run_setting(source):
     assert agent_file == exported and task == SMOKE.task
     assert kwargs["coplayer"] == "bot" and "dropout" not in kwargs
     assert held_out_ct.evaluation_setting(file)[1:] == (task, kwargs)
+
+
+def test_held_out_ct_of_an_export_equals_its_checkpoints_and_names_its_source(source):
+    _, file, _, _, exported = source
+    from_export = held_out_ct.held_out_ct(os.path.dirname(exported), seeds=1)
+    from_checkpoint = held_out_ct.held_out_ct(file, seeds=1)
+    assert from_export["checkpoint"] == from_checkpoint["checkpoint"] == os.path.basename(file)
+    assert from_export["agent"] == export.FILE and "agent" not in from_checkpoint
+    assert from_export["env_steps"] == from_checkpoint["env_steps"] == 4321
+    for mode in ("sampled_actions", "mean_action"):
+        assert from_export[mode] == from_checkpoint[mode]
