@@ -311,9 +311,20 @@ def test_a_refused_sign_up_waits_and_retries_by_itself(tmp_path, browser):
         others = threading.Thread(target=sign_up_many, daemon=True)
         others.start()
         wait_until(lambda: 429 in refused)
-        driver.find_element(By.ID, "agree").click()
-        status = wait_until(lambda: "again" in (text := driver.find_element(
-            By.ID, "consent-status").text) and text, timeout=20)
+
+        def refused_or_in():
+            text = driver.find_element(By.ID, "consent-status").text
+            if "again" in text:
+                return text
+            return phase(driver) not in ("consent", "signing_up") and "in"
+        for _ in range(5):  # the page may catch a token the others missed: try again
+            driver.find_element(By.ID, "agree").click()
+            status = wait_until(refused_or_in, timeout=20)
+            if status != "in":
+                break
+            driver.execute_script("localStorage.clear()")
+            driver.refresh()
+            wait_until(lambda: driver.find_element(By.ID, "agree").is_displayed())
         assert "please wait" in status and "tries again by itself" in status
         assert driver.execute_script("return localStorage.getItem('goalcycle_study:crowd')") \
             is None
