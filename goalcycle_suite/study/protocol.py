@@ -2,12 +2,17 @@
 
 Page -> server (JSON text frames, at most MAX_MESSAGE_BYTES, RATE per second):
   {"type": "hello", "participant": "p0001", "key": "..."}  first: who is playing
-  {"type": "keys", "keys": ["w", "left"]}    the keys held now (sent when they change)
+  {"type": "keys", "keys": ["w", "left"]}    the keys held now (sent when they change);
+                                             they count only between a trial's start and
+                                             its end (each trial starts from none)
   {"type": "start"}                          begin the trial the page is showing
   {"type": "ping", "t": 123.4}               answered by {"type": "pong", "t": 123.4}
 
 Server -> page:
   {"type": "welcome", "participant", "study", "count", "next"}  after a good hello
+  {"type": "waiting", "index", "count", "position", "playing", "capacity"}
+      every place is taken (the study's max_playing): the trial waits its turn; sent
+      again when the position changes
   {"type": "loading", "index", "count", "trial"}    a trial's world is being built
   {"type": "trial", "index", "count", "trial", "world", "avatar", "camera", "state", ...}
       once per trial: the /world description (foxglove.SceneUpdate as JSON) and more
