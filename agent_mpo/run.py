@@ -109,7 +109,14 @@ def parse_args(argv=None):
                              "configuration and task (the networks' shapes must match) and a "
                              "fresh orchestrator; recorded in warm_start.json. A staged "
                              "curriculum by hand: e.g. four_goals, then five_goals in 20 m")
+    parser.add_argument("--export-to", default=None, metavar="FOLDER",
+                        help="with every checkpoint, also write its export (agent_mpo.export: "
+                             "FOLDER/agent.safetensors, 5.7 MB against the checkpoint's 22.8) "
+                             "there: what a run that moves to another machine commits, to go "
+                             "on with --warm-start FOLDER (embedded runs only)")
     args = parser.parse_args(argv)
+    if args.export_to is not None and args.distributed != "none":
+        parser.error("--export-to is taken by the embedded run only (--distributed none)")
     if args.warm_start is not None and not os.path.exists(args.warm_start):
         parser.error(f"--warm-start {args.warm_start!r}: no such file or folder; expected "
                      "an agent checkpoint file, a training logdir or an exported agent")
@@ -145,9 +152,10 @@ class Training:
     also the acting loop's Progress and Orchestrator (thread-safe, under `lock`)."""
 
     def __init__(self, config: MPOConfig, logdir: str, seed: int,
-                 warm_start: str | None = None):
+                 warm_start: str | None = None, export_to: str | None = None):
         self.config = config
         self.logdir = logdir
+        self.export_to = export_to
         self.networks = Networks(config, action_dim=5)
         self.replay = make_replay(config, seed)
         self.rate_limiter = RateLimiter.for_config(config)
@@ -181,7 +189,12 @@ class Training:
             counters = {**self.counters, "orchestrator": self.orchestrator.state_dict()}
             # Copied to host under the lock: the next update donates the device buffers.
             state = jax.device_get(self.learner.state)
-        return checkpoint.save(self.logdir, state, self.config, counters)
+        path = checkpoint.save(self.logdir, state, self.config, counters)
+        if self.export_to is not None:  # the small file a run can be committed as
+            from agent_mpo import export
+            export.write(os.path.join(self.export_to, export.FILE), state, self.config,
+                         counters, source=path)
+        return path
 
     # ---- the acting loop's Progress and Orchestrator (agent_mpo.acting_loop) ----------
 
@@ -388,7 +401,8 @@ def main(argv=None) -> int:
     try:
         return train_embedded(config, args.logdir, args.steps, seed=args.seed,
                               log_every=args.log_every, checkpoint_every=args.checkpoint_every,
-                              make_env=make_env, warm_start=args.warm_start)
+                              make_env=make_env, warm_start=args.warm_start,
+                              export_to=args.export_to)
     except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
         print(f"run.py: error: {error}", file=sys.stderr)
         return 2
@@ -418,13 +432,16 @@ def expert_training_env(path: str):
 
 def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
                    log_every: float = 10.0, checkpoint_every: float = 300.0,
-                   make_env=None, warm_start: str | None = None) -> int:
+                   make_env=None, warm_start: str | None = None,
+                   export_to: str | None = None) -> int:
     """The embedded run: actor and learner threads until `steps` environment steps in
     all (resuming from logdir's newest good checkpoint), logging and checkpointing from
     this thread. `config` is the one prepare_logdir returned for logdir; `make_env`
     optionally replaces the training worlds (agent_mpo.acting_loop.TrainingWorld);
-    `warm_start` (checkpoint.restore) starts a new logdir from another run's checkpoint."""
-    training = Training(config, logdir, seed, warm_start)
+    `warm_start` (checkpoint.restore) starts a new logdir from another run's checkpoint
+    or exported agent; `export_to` (a folder) gets the export (agent_mpo.export) of every
+    checkpoint written."""
+    training = Training(config, logdir, seed, warm_start, export_to)
     log = ScalarLog(logdir)
     threads = [threading.Thread(target=act, args=(training, seed, steps, make_env),
                                 name="actor", daemon=True),

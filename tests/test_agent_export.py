@@ -189,14 +189,26 @@ def test_a_warm_start_from_an_export_takes_networks_duals_and_counts_with_fresh_
 def test_run_py_trains_on_from_an_export_and_its_step_counts_go_on(tmp_path):
     source = str(tmp_path / "source")
     common = ["--preset", "smoke", "--set", "samples_per_insert=1.0", "--log-every", "0.5"]
-    assert run.main(common + ["--steps", "800", "--logdir", source]) == 0
-    _, source_state, _, _ = checkpoint.load_latest(source, template())
+    shipped = tmp_path / "shipped"  # what a run that moves machines commits
+    assert run.main(common + ["--steps", "800", "--logdir", source,
+                              "--export-to", str(shipped)]) == 0
+    newest, source_state, _, source_counters = checkpoint.load_latest(source, template())
+    meta = export.read_metadata(str(shipped))
+    assert meta["source"] == os.path.basename(newest)
+    assert meta["counters"]["env_steps"] == source_counters["env_steps"] == 800
+    assert meta["counters"]["wall_seconds"] == source_counters["wall_seconds"] > 0
+    _, params = agent_mpo.load_params(str(shipped))
+    assert_trees_equal(params, source_state.params)
     assert export.main([source, "--out", str(tmp_path / "exported")]) == 0
+    assert_trees_equal(agent_mpo.load_params(str(tmp_path / "exported"))[1], params)
+    with pytest.raises(SystemExit):
+        run.parse_args(["--distributed", "ray", "--export-to", str(shipped)])
     logdir = tmp_path / "next"
     assert run.main(common + ["--steps", "1600", "--logdir", str(logdir),
                               "--warm-start", str(tmp_path / "exported")]) == 0
     _, state, _, counters = checkpoint.load_latest(str(logdir), template())
     assert counters["env_steps"] == 1600
+    assert counters["wall_seconds"] > source_counters["wall_seconds"]  # hours go on too
     assert int(state.steps) > int(source_state.steps) > 0
     rows = [json.loads(line) for line in (logdir / "log.jsonl").read_text().splitlines()]
     assert rows and all(row["env_steps"] >= 800 for row in rows)
