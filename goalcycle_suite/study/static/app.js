@@ -373,9 +373,19 @@ async function signUp() {
   }
 }
 
+async function studyInfo() {
+  for (let attempt = 0; ; attempt++) {
+    try {
+      const response = await fetch("/api/study");
+      if (response.ok) return await response.json();
+    } catch (e) { /* the server is starting or unreachable: try again */ }
+    $("title").textContent = "Waiting for the study server...";
+    await sleep(Math.min(1000 * 2 ** attempt, 10000));
+  }
+}
+
 async function main() {
-  const response = await fetch("/api/study");
-  study.info = await response.json();
+  study.info = await studyInfo();
   document.title = study.info.title;
   $("title").textContent = study.info.title;
   requestAnimationFrame(frame);
