@@ -62,6 +62,7 @@ import dataclasses
 import json
 import math
 import os
+import time
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -426,9 +427,16 @@ def evaluate(policy: PolicySpec, config: MemoryConfig, seed_base: int, workers: 
         results[label] = {"policy": dataclasses.asdict(spec), "mode": mode,
                           **summarise(mine, config)}
     headline = plan[0][0]
+    provenance = {}
+    if policy.kind == "checkpoint":  # which file a folder meant, and its training
+        from agent_mpo import export
+        agent_file, meta = export.resolve(policy.source)
+        provenance = {"checkpoint": os.path.basename(agent_file), "export": meta["export"],
+                      "source": meta.get("source"),
+                      "env_steps": meta["counters"]["env_steps"]}
     references = {spec.source: results[label] for label, spec, _ in plan
                   if spec.kind == "reference" and spec.source in REFERENCES}
-    return {"section": NAME, "config": dataclasses.asdict(config),
+    return {"section": NAME, **provenance, "config": dataclasses.asdict(config),
             "switch_step": config.switch_step, "after_steps": config.after_steps,
             "scored_steps": [config.switch_step + 1, config.episode_length],
             "seeds": seeds, "headline": headline, "measurements": results,
@@ -588,7 +596,10 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
     settings.recordings_per_section episodes of the first world (headline mode)."""
     if config is None:
         config = config_for(policy, settings, worlds, task, world_size)
+    started = time.perf_counter()
     numbers = evaluate(policy, config, settings.seed_base, settings.workers, settings.progress)
+    numbers["seconds"] = time.perf_counter() - started  # the episodes' wall time
+    numbers["workers"] = settings.workers
     write(numbers, out_dir)
     recordings = []
     if settings.recordings_per_section > 0:

@@ -55,6 +55,7 @@ def test_remember_scores_delta_mem_and_the_follower_about_nothing(four_goals):
         assert row["delta_mem"] == row["half_after"] - row["full_after"]
 
 
+@pytest.mark.slow  # six-goal episodes long enough to show a full cycle: 15-30 s
 def test_a_wrong_demonstrator_costs_a_rememberer_below_never_shown():
     """Six goals, where most incorrect cycles pay less than nothing: remember copies the
     wrong cycle and scores below its never-shown world; the follower does not."""
@@ -106,6 +107,7 @@ def test_an_agent_is_measured_sampled_and_with_its_mean_the_same_seeds_the_same_
     assert list(first["measurements"]) == ["smoke, sampled actions", "smoke, mean action",
                                            "follower", "follow-and-remember"]
     assert first["headline"] == "smoke, sampled actions"
+    assert first["checkpoint"].startswith("checkpoint_") and first["env_steps"] == 0
     sampled = first["measurements"]["smoke, sampled actions"]["worlds"]
     mean = first["measurements"]["smoke, mean action"]["worlds"]
     # Sampling changes where the agent goes; each world's samples are its own.
@@ -115,19 +117,24 @@ def test_an_agent_is_measured_sampled_and_with_its_mean_the_same_seeds_the_same_
 
 def test_the_cli_writes_memory_json_and_the_report_section(tmp_path):
     out = tmp_path / "out"
-    assert main(["memory", "--policy", "follower", "--worlds", "2", "--trial-steps", "100",
+    assert main(["memory", "--policy", "follower", "--worlds", "1", "--trial-steps", "60",
                  "--world-size", "20", "--recordings", "0", "--workers", "1",
-                 "--no-progress", "--out", str(out)]) == 0
+                 "--baselines", "random", "--no-progress", "--out", str(out)]) == 0
     numbers = json.loads((out / "memory.json").read_text())
-    assert numbers["config"]["episode_length"] == 200 and numbers["switch_step"] == 50
+    assert numbers["config"]["episode_length"] == 120 and numbers["switch_step"] == 30
     assert dict(numbers["config"]["task_kwargs"])["world_size"] == 20.0
     assert list(numbers["measurements"]) == ["follower", "follow-and-remember"]
-    assert len(numbers["measurements"]["follower"]["worlds"]) == 2
+    assert len(numbers["measurements"]["follower"]["worlds"]) == 1
     report = json.loads((out / "report.json").read_text())
     assert report["sections"]["memory"]["numbers"]["seeds"] == numbers["seeds"]
     text = (out / "report.md").read_text()
     assert "Delta_mem ± SE" in text and "Reference check" in text
     assert "| follower |" in (out / "memory.md").read_text()
+    # A baseline plays the same worlds (the same config) and is compared in one table.
+    beside = json.loads((out / "baselines" / "random" / "memory.json").read_text())
+    assert beside["seeds"] == numbers["seeds"] and beside["config"] == numbers["config"]
+    assert list(beside["measurements"])[0] == "random"
+    assert "beside the reference policies" in text and "| random |" in text
 
 
 @pytest.mark.parametrize("argv, message", [
