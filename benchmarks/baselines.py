@@ -410,7 +410,8 @@ def run_settings(algo: str, stage: str, frame_stack: int, action_repeat: int, se
 
 def train(stage: str, algo: str, run_dir: str, steps: int, settings: Mapping[str, Any],
           seed: int, checkpoint_every: float = 600.0, log_every: float = 30.0) -> dict:
-    """Trains (or resumes) one run up to `steps` environment steps; its counters."""
+    """Trains (or resumes) one run to `steps` environment steps (PPO: to the end of the
+    rollout that reaches them, at most 16 x 256 decisions more); its counters."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     os.makedirs(run_dir, exist_ok=True)
@@ -470,7 +471,9 @@ def train(stage: str, algo: str, run_dir: str, steps: int, settings: Mapping[str
                 Progress.last_save = now
                 refresh()
                 save_checkpoint(run_dir, model, algo, counters, settings)
-            return not _Stop.requested and counters["env_steps"] < steps
+            # learn() itself stops at `steps` (PPO after the rollout that reaches it, which
+            # it trains on); a stop request ends it at once.
+            return not _Stop.requested
 
     remaining = math.ceil((steps - counters["env_steps"]) / repeat)
     try:
@@ -699,7 +702,8 @@ def parse_args(argv=None):
     parser.add_argument("--checkpoint-every", type=float, default=600.0,
                         help="seconds between checkpoints")
     parser.add_argument("--eval-only", action="store_true",
-                        help="measure the saved runs without training")
+                        help="measure the saved runs without training (each with the "
+                             "settings it was trained with)")
     args = parser.parse_args(argv)
     args.stages = _choices(parser, "--stages", args.stages, STAGES)
     args.algos = _choices(parser, "--algos", args.algos, ALGOS)

@@ -311,3 +311,14 @@ def test_the_json_is_strict_and_replaced_whole(bl, tmp_path):
     assert "NaN" not in text and not list(out.parent.glob("*.tmp"))
     bl.write_json(str(out), {"results": []})
     assert json.loads(out.read_text()) == {"results": []}
+
+
+def test_the_stages_train_in_the_ladders_settings(bl):
+    assert bl.stage_task_kwargs("a") == {"world_size": 16.0, "num_goals": 2, "dropout": "no",
+                                         "coplayer": "none"}
+    assert bl.stage_task_kwargs("b") == {"world_size": 16.0, "dropout": "no", "coplayer": "bot"}
+    settings = bl.run_settings("sac", "b", frame_stack=4, action_repeat=4, seed=0)
+    assert settings["observation"] == ["lidar", "prev_reward"]
+    assert settings["gamma"] == pytest.approx(0.99387 ** 4)
+    assert settings["hyperparameters"] == bl.ALGO_SETTINGS["sac"]
+    assert settings["hyperparameters"] is not bl.ALGO_SETTINGS["sac"]
