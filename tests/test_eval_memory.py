@@ -55,7 +55,6 @@ def test_remember_scores_delta_mem_and_the_follower_about_nothing(four_goals):
         assert row["delta_mem"] == row["half_after"] - row["full_after"]
 
 
-@pytest.mark.slow  # six-goal episodes long enough to show a full cycle: 15-30 s
 def test_a_wrong_demonstrator_costs_a_rememberer_below_never_shown():
     """Six goals, where most incorrect cycles pay less than nothing: remember copies the
     wrong cycle and scores below its never-shown world; the follower does not."""
