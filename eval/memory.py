@@ -20,7 +20,7 @@ over worlds, with the paired standard error (std of the per-world differences, d
 over sqrt(n)). A follower stops when the expert goes (about 0 in both), an independent
 explorer scores the same whether or not it was shown anything (about 0 difference);
 only remembering what was shown scores. A rememberer copies the wrong cycle too: with 5
-or more goals most incorrect cycles pay less than nothing, so it scores below
+or more goals an incorrect cycle pays less than nothing on average, so it scores below
 `never_shown`; with 4 goals every incorrect full cycle pays 0 per lap (two of its four
 moves are edges of the rewarding cycle, in alternating directions), so it scores about
 what it scores never shown, and the control reads as wrong minus shown (what showing a
@@ -513,7 +513,8 @@ def table_markdown(results: Mapping[str, Mapping[str, Any]]) -> str:
         lines.append(
             f"| {label} | {_pm(s['delta_mem'])} | {_value(s['half_after'])} | "
             f"{_value(s['full_after'])} | {_pm(s['wrong_minus_full'])} | "
-            f"{_pm(s['wrong_minus_half'])} | {_pm(s['relocated_minus_full'])} | {_value(s['half_before'])} | "
+            f"{_pm(s['wrong_minus_half'])} | {_pm(s['relocated_minus_full'])} | "
+            f"{_value(s['half_before'])} | "
             f"{_value(s['entries_per_30s'])} | {_percent(s['correct_share_after_first'])} | "
             f"{_percent(s['near_barrier_share'])} |")
     return "\n".join(lines)

@@ -56,7 +56,7 @@ def test_remember_scores_delta_mem_and_the_follower_about_nothing(four_goals):
 
 
 def test_a_wrong_demonstrator_costs_a_rememberer_below_never_shown():
-    """Six goals, where most incorrect cycles pay less than nothing: remember copies the
+    """Six goals, where an incorrect cycle pays -1.3 a lap on average: remember copies the
     wrong cycle and scores below its never-shown world; the follower does not."""
     config = memory.MemoryConfig(worlds=2, episode_length=650, switch_step=350,
                                  task="six_goals")
