@@ -240,6 +240,9 @@ def _markdown(policy, settings, baseline_specs, entries, skipped, report) -> str
     kind = "agent checkpoint" if policy.kind == "checkpoint" else "reference policy"
     lines = [f"# Evaluation report: {policy.label}", "",
              f"- Policy: {kind} `{policy.source}`",
+             *([("- Acting: the policy's mean action in every section, but for the memory "
+                 "section, which reports sampled actions (as in training) beside it")]
+               if policy.kind == "checkpoint" else []),
              f"- Size: {'quick (smoke size)' if settings.quick else 'full'}; "
              f"{settings.trial_steps}-step trials; {settings.workers} worker process(es)",
              f"- Reference policies beside it: "
