@@ -307,20 +307,6 @@ def _stand_candidates(contype, conaffinity, xpos, xmat, rbound, aabb, allowed, g
     return n
 
 
-_UP = np.array([0.0, 0.0, 1.0])
-_SENSED_ONLY = np.array([i == GROUP_SENSED for i in range(6)], dtype=np.uint8)
-
-
-def headroom(model, data, handles: AvatarHandles, position: np.ndarray) -> float:
-    """Free height straight above `position`, up to the first sensed geom (goals included).
-
-    A single ray: `room_to_stand` is what decides whether a crouched avatar can stand.
-    """
-    geomid = np.zeros(1, dtype=np.int32)
-    d = mujoco.mj_ray(model, data, position, _UP, _SENSED_ONLY, 1, handles.body_id, geomid)
-    return np.inf if d < 0 else d
-
-
 STAND_TOLERANCE = 0.01  # m of overlap a standing-up sphere may have (contact slop)
 
 
