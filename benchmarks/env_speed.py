@@ -114,7 +114,7 @@ class RecastClock:
     def __init__(self, env):
         self.seconds = 0.0
         lidar = env.task.lidar_sensor
-        recast = lidar._see_avatars_through_goals
+        recast = lidar.see_avatars_through_goals
 
         def timed(*args):
             start = CLOCK()
@@ -123,7 +123,7 @@ class RecastClock:
             finally:
                 self.seconds += CLOCK() - start
 
-        lidar._see_avatars_through_goals = timed
+        lidar.see_avatars_through_goals = timed
 
 
 def main() -> None:

@@ -31,10 +31,12 @@ import numpy as np
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import (
-    CLASS_AVATAR, CLASS_GOAL, CLASS_NONE, GROUP_HIDDEN, GROUP_SENSED, GROUP_SILHOUETTE,
-    GROUP_TERRAIN)
+    CLASS_AVATAR, CLASS_GOAL, CLASS_NONE, CLASS_TERRAIN, GROUP_HIDDEN, GROUP_SENSED,
+    GROUP_SILHOUETTE, GROUP_TERRAIN)
 
 NUM_RAYS = dims.LIDAR_ROWS * dims.LIDAR_COLS
+DISTANCE_CHANNEL = 5  # after the one-hot of the five classes (CLASS_VERTICAL .. CLASS_TERRAIN)
+RGB_CHANNEL = 6       # the goal's red; green and blue follow
 ALTITUDES = np.radians(np.linspace(-90.0, 90.0, dims.LIDAR_ROWS))
 AZIMUTHS = np.radians(np.arange(dims.LIDAR_COLS) * 360.0 / dims.LIDAR_COLS)
 
@@ -178,17 +180,17 @@ def _assemble(geomid, dist, terrain_dist, geom_class, geom_rgb, view, out):
             cls = geom_class[g]
         td = terrain_dist[i]
         if td >= 0.0 and (cls < 0 or td < d):
-            cls = 4
+            cls = CLASS_TERRAIN
             d = td
         if cls < 0:
-            out[i, 5] = 1.0
+            out[i, DISTANCE_CHANNEL] = 1.0
             continue
         out[i, cls] = 1.0
-        out[i, 5] = min(d, view) / view
-        if cls == 2:
-            out[i, 6] = geom_rgb[g, 0]
-            out[i, 7] = geom_rgb[g, 1]
-            out[i, 8] = geom_rgb[g, 2]
+        out[i, DISTANCE_CHANNEL] = min(d, view) / view
+        if cls == CLASS_GOAL:
+            out[i, RGB_CHANNEL] = geom_rgb[g, 0]
+            out[i, RGB_CHANNEL + 1] = geom_rgb[g, 1]
+            out[i, RGB_CHANNEL + 2] = geom_rgb[g, 2]
 
 
 @numba.njit(cache=True)
@@ -367,15 +369,15 @@ class Lidar:
                                  model.geom_rbound, self._rays, self._rays_dirs)
         self._rays_n = n
         if n:
-            self._see_avatars_through_goals(model, data, origin, exclude_body)
+            self.see_avatars_through_goals(model, data, origin, exclude_body)
             _reassemble_through_goals(self._rays, n, self._rays_geomid, self._rays_dist,
                                       terrain_dist, self._geom_class, geomid, dist,
                                       self.geom_rgb, dims.VIEW_DISTANCE, out)
 
-    def _see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> None:
+    def see_avatars_through_goals(self, model, data, origin, exclude_body: int) -> None:
         """Casts the `_rays_n` rays selected in `_rays` (their first hit is a goal, and
         they may meet a co-player beyond it) again without the goals, into the `_rays_*`
-        buffers."""
+        buffers. Public so that benchmarks/env_speed.py can time this second cast."""
         n = self._rays_n
         groups = model.geom_group
         swap = self._goal_groups  # GROUP_HIDDEN for every goal between casts
