@@ -40,9 +40,6 @@ from agent_mpo.config import MPOConfig
 Params = Any
 Carry = tuple[jax.Array, jax.Array]  # (cell, hidden) for the LSTM; the MLP carries zeros
 
-NETWORK_INPUTS = ("lidar", "prev_reward")   # what the networks read
-LOSS_TARGETS = ("avatar", "avatar_visible")  # privileged: loss targets only
-
 
 class _DenseOfConcat(nn.Module):
     """nn.Dense(features) applied to concatenate([x, extra], -1), without building the

@@ -67,8 +67,8 @@ PROTOBUF_TOPICS = {
     TOPIC_LIDAR: PointCloud,
 }
 
-# Hit classes of LIDAR channels 0-4, and the colours their points are drawn in (RGBA 0-255).
-LIDAR_CLASSES = ("vertical_obstacle", "horizontal_obstacle", "goal", "avatar", "terrain")
+# The colours the points of LIDAR channels 0-4 (hit classes: goalcycle_suite.arenas.
+# goalcycle_arena.CLASS_VERTICAL .. CLASS_TERRAIN) are drawn in (RGBA 0-255).
 LIDAR_CLASS_RGBA = (
     (150, 110, 75, 255),   # vertical obstacle (pillar): brown
     (240, 160, 40, 255),   # horizontal obstacle (log): orange
