@@ -30,6 +30,7 @@ from agent_mpo import losses
 from agent_mpo.config import MPOConfig
 from agent_mpo.networks import Networks, Params, embed_action
 from agent_mpo.replay import SequenceReplay
+from goalcycle_suite.dimensions import ACTION_NAMES
 
 
 class TrainingState(NamedTuple):
@@ -168,7 +169,9 @@ def make_loss(networks: Networks):
     return loss_fn
 
 
-ACTION_NAMES = ("forward", "strafe", "turn", "look", "jump")  # the action's dimensions
+# The action's dimensions as the diagnostics name them: the suite's ACTION_NAMES without
+# their direction ("strafe_left" -> "strafe"), the keys saturation/<name> of the log.
+SATURATION_NAMES = tuple(name.split("_")[0] for name in ACTION_NAMES)
 SATURATED = 0.99  # |tanh(mean)| above this: the dimension's samples all act alike
 
 
@@ -180,7 +183,7 @@ def learning_signal(online_mean, samples, sampled_q, q_online, targets, mask, li
     coplayer_in_lidar: share of steps with a co-player in some LIDAR ray."""
     mask = jnp.asarray(mask, jnp.float32)
     out = {f"saturation/{name}": jnp.mean(jnp.abs(jnp.tanh(online_mean[:, d])) > SATURATED)
-           for d, name in enumerate(ACTION_NAMES[:online_mean.shape[-1]])}
+           for d, name in enumerate(SATURATION_NAMES[:online_mean.shape[-1]])}
     out["action_spread"] = jnp.mean(jnp.std(jnp.tanh(samples), axis=0))
     out["q_spread"] = jnp.mean(jnp.std(sampled_q, axis=0))
     out["td_error"] = (jnp.sum(mask * jnp.abs(targets - q_online))

@@ -27,7 +27,7 @@ from goalcycle_suite.rules import dropout, game, geometry
 
 _TAU = 2 * np.pi
 
-ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
+ACTION_NAMES = dims.ACTION_NAMES  # the action's dimensions, in order
 # What a policy observes (the MEDAL network's only inputs) and what only the environment
 # knows: the AVATAR reading and its visibility flag are PRIVILEGED (the paper's training
 # target for the attention loss, never an input). The Gymnasium and PettingZoo interfaces
