@@ -11,7 +11,7 @@ number it measured. `eval/report.py` runs the sections and assembles the report.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 from goalcycle_suite import seeds
 
@@ -94,6 +94,3 @@ class SectionResult:
     markdown: str
     figures: list[str] = dataclasses.field(default_factory=list)
     recordings: list[str] = dataclasses.field(default_factory=list)
-
-
-SectionRunner = Callable[[PolicySpec, Settings, str], SectionResult]

@@ -9,7 +9,6 @@ take the episode's seed.
 
 from __future__ import annotations
 
-import functools
 from typing import Callable
 
 from eval.common import PolicySpec
@@ -54,15 +53,6 @@ def expert_controllers(path: str, params) -> list:
         import agent_mpo
         _EXPERTS[path] = agent_mpo.expert_coplayer(path).make_actor
     return [ActorCoPlayer(_EXPERTS[path])] + list(default_coplayers(params)[1:])
-
-
-def _make_actor(spec: PolicySpec, env):
-    return factory(spec)(env)
-
-
-def make_actor_for(spec: PolicySpec) -> Callable:
-    """A picklable `make_actor(env)` (for measure_ct and worker processes)."""
-    return functools.partial(_make_actor, spec)
 
 
 def from_arguments(checkpoint: str | None, policy: str | None,
