@@ -187,8 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--sections", metavar="LIST", type=_names("--sections", SECTIONS),
                         default=SECTIONS,
                         help=f"comma-separated sections to run, in order (default all: "
-                             f"{', '.join(SECTIONS)}); a section whose module is not in this "
-                             "checkout is skipped with a note")
+                             f"{', '.join(SECTIONS)})")
     for name in SECTIONS:
         sub = commands.add_parser(name, help=SECTION_HELP[name],
                                   description=f"The {name} section alone: "
@@ -263,8 +262,6 @@ def main(argv=None) -> int:
     if report["files"]["html"]:
         print(f"html:   {os.path.join(args.out, report['files']['html'])}")
     print(f"json:   {os.path.join(args.out, report['files']['json'])}")
-    for name, why in report["skipped"].items():
-        print(f"not run: {name} ({why})")
     return 0
 
 

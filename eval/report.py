@@ -8,13 +8,12 @@ writes into the output folder
 
     report.md      self-contained Markdown (tables, the figures beside it)
     report.html    the same as HTML (when markdown-it-py is installed)
-    report.json    every number, the settings, the seeds, timings, skipped sections
+    report.json    every number, the settings, the seeds, timings
     figures/*.png  the sections' figures; baselines/<name>/figures/*.png theirs
     recordings/*.mcap  a few episodes per section (goalcycle_suite.recording)
 
-Sections are the modules `eval.<name>` of SECTIONS, imported when they run: a section
-whose module does not exist (yet) is skipped with a note in the report; any other import
-error is raised. A section module provides `run(policy, settings, out_dir) ->
+Sections are the modules `eval.<name>` of SECTIONS, imported when they run (an import
+error is raised). A section module provides `run(policy, settings, out_dir) ->
 SectionResult` and, optionally, `compare(results_by_label, out_dir) -> (markdown,
 figures)` for the table beside the reference policies (without it the report compares
 `numbers["summary"]`, when the section gives one). `section_options[name]` are keyword
@@ -49,20 +48,10 @@ REFERENCE_LABELS = {"random": "random", "oracle": "solo oracle", "follower": "fo
 
 
 def load_section(name: str):
-    """The section's module, or None when that module does not exist."""
+    """The section's module."""
     if name not in SECTION_MODULES:
         raise ValueError(f"section {name!r} is not one of {tuple(SECTION_MODULES)}")
-    module_name = SECTION_MODULES[name]
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as error:
-        if error.name == module_name:
-            return None
-        raise  # the section exists but something it imports is missing: not ours to hide
-
-
-def available_sections() -> tuple[str, ...]:
-    return tuple(name for name in SECTION_MODULES if load_section(name) is not None)
+    return importlib.import_module(SECTION_MODULES[name])
 
 
 def reference_spec(name: str) -> PolicySpec:
@@ -161,14 +150,8 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
     os.makedirs(out_dir, exist_ok=True)
     started = time.time()
     entries: list[dict[str, Any]] = []
-    skipped: dict[str, str] = {}
     for name in sections:
         module = load_section(name)
-        if module is None:
-            skipped[name] = (f"module {SECTION_MODULES[name]} is not in this checkout "
-                             f"(eval/{name}.py is missing), so the section was not run")
-            log(f"[eval] skipping section {name!r}: {skipped[name]}")
-            continue
         log(f"[eval] section {name}: {policy.label}")
         start = time.perf_counter()
         options = dict(section_options.get(name, {}))
@@ -194,10 +177,10 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
                 entry["comparison"] = (table or "The section gives no summary numbers to "
                                        "compare; see each policy's numbers in report.json.", [])
         entries.append(entry)
-    report = _report_json(policy, settings, sections, baselines, entries, skipped, started)
+    report = _report_json(policy, settings, sections, baselines, entries, started)
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(jsonable(report), f, indent=1, allow_nan=False)
-    markdown = _markdown(policy, settings, baseline_specs, entries, skipped, report)
+    markdown = _markdown(policy, settings, baseline_specs, entries, report)
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write(markdown)
     html = _html(markdown, f"Evaluation report: {policy.label}")
@@ -209,7 +192,7 @@ def build_report(policy: PolicySpec, settings: Settings, out_dir: str,
     return report
 
 
-def _report_json(policy, settings, sections, baselines, entries, skipped, started) -> dict:
+def _report_json(policy, settings, sections, baselines, entries, started) -> dict:
     return {
         "policy": dataclasses.asdict(policy),
         "settings": dataclasses.asdict(settings),
@@ -229,14 +212,13 @@ def _report_json(policy, settings, sections, baselines, entries, skipped, starte
                           for label, (r, s) in e["baselines"].items()},
             "comparison_figures": e["comparison"][1] if e["comparison"] else []}
             for e in entries},
-        "skipped": skipped,
         "git_commit": _git_commit(),
         "created": datetime.datetime.fromtimestamp(started).isoformat(timespec="seconds"),
         "seconds": time.time() - started,
     }
 
 
-def _markdown(policy, settings, baseline_specs, entries, skipped, report) -> str:
+def _markdown(policy, settings, baseline_specs, entries, report) -> str:
     kind = "agent checkpoint" if policy.kind == "checkpoint" else "reference policy"
     lines = [f"# Evaluation report: {policy.label}", "",
              f"- Policy: {kind} `{policy.source}`",
@@ -256,8 +238,6 @@ def _markdown(policy, settings, baseline_specs, entries, skipped, report) -> str
              "## Contents", ""]
     for k, e in enumerate(entries, start=1):
         lines.append(f"{k}. {e['result'].title} (`{e['name']}`, {e['seconds']:.0f} s)")
-    for name, why in skipped.items():
-        lines.append(f"- not run: `{name}` ({why})")
     for k, e in enumerate(entries, start=1):
         result = e["result"]
         lines += ["", f"## {k}. {result.title}", "", result.markdown.strip(), ""]
@@ -272,9 +252,6 @@ def _markdown(policy, settings, baseline_specs, entries, skipped, report) -> str
                     lines.append("")
                     lines.append(f"{label}'s own figures: " + ", ".join(
                         f"[{os.path.basename(f)}]({f})" for f in other.figures))
-    if skipped:
-        lines += ["", "## Sections not run", ""]
-        lines += [f"- `{name}`: {why}" for name, why in skipped.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -251,16 +251,6 @@ def test_generalisation_quick_grid_scores_and_marks_out_of_distribution_cells():
 # ---- report and CLI ----------------------------------------------------------------------
 
 
-def test_a_missing_section_module_is_skipped_with_a_note(tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(report.SECTION_MODULES, "fidelity", "eval._no_such_section")
-    result = report.build_report(ref("remember"), QUICK, str(tmp_path), sections=("fidelity",))
-    assert "eval._no_such_section" in result["skipped"]["fidelity"]
-    text = (tmp_path / "report.md").read_text()
-    assert "Sections not run" in text and "eval._no_such_section" in text
-    assert json.loads((tmp_path / "report.json").read_text())["skipped"] == result["skipped"]
-    assert "skipping section 'fidelity'" in capsys.readouterr().err
-
-
 def test_a_section_whose_imports_fail_is_not_skipped(tmp_path, monkeypatch):
     (tmp_path / "broken_eval_section.py").write_text("import a_module_that_is_not_there_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
