@@ -186,7 +186,7 @@ def demonstrated_share(agent_moves: Sequence[tuple[int, int]],
 # ------------------------------------------------------------------ episodes
 def episode_length(settings: Settings) -> int:
     """Two trials (the paper's 1800 steps; shorter where the settings shrink the trial)."""
-    return 2 * int(getattr(settings, "trial_steps", 900))
+    return 2 * settings.trial_steps
 
 
 def _environment(task: str, seed: int, length: int, condition: str, direction: int | None):

@@ -215,7 +215,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
         return not_applicable(policy)
     if episodes is None:
         episodes = QUICK_EPISODES if settings.quick else DEFAULT_EPISODES
-    full_length = 2 * int(getattr(settings, "trial_steps", 900))
+    full_length = 2 * settings.trial_steps
     if episode_length is None:
         episode_length = min(QUICK_EPISODE_LENGTH, full_length) if settings.quick else full_length
     if probe_seeds is None:
