@@ -28,17 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 import rlax
 
+from agent_mpo.config import MPOConfig
+
 Array = chex.Array
 
-# --------------------------------------------------------------------------
-# Paper constants (table "Training hyperparameters", MPO section).
-# --------------------------------------------------------------------------
-EPSILON_TEMPERATURE = 2e-2  # KL bound of the non-parametric E-step policy.
-EPSILON_MEAN = 2.4e-2  # "Epsilon Alpha KL mean".
-EPSILON_STDDEV = 7e-5  # "Epsilon Alpha KL cov".
-TEMPERATURE_INIT = 0.325  # "Temperature Init".
-ALPHA_INIT = 1.0  # "Alpha Init" (for both mean and covariance multipliers).
-NUM_SAMPLES = 100  # "Policy Samples".
+# The paper's constants (table "Training hyperparameters", MPO section) are MPOConfig's
+# defaults, the defaults of the functions below: MPOConfig.epsilon (the E-step's KL
+# bound), epsilon_mean ("Epsilon Alpha KL mean"), epsilon_stddev ("Epsilon Alpha KL cov"),
+# temperature_init ("Temperature Init"), alpha_init ("Alpha Init", for both the mean and
+# the covariance multipliers).
 
 # As in Acme: duals are value = softplus(param) + 1e-8 and the params are
 # clipped from below after each update (see `clip_duals`).
@@ -182,8 +180,8 @@ def inverse_softplus(value: float) -> float:
 
 def init_duals(
     action_dim: int,
-    temperature_init: float = TEMPERATURE_INIT,
-    alpha_init: float = ALPHA_INIT,
+    temperature_init: float = MPOConfig.temperature_init,
+    alpha_init: float = MPOConfig.alpha_init,
     per_dim_constraining: bool = True,
     dtype=jnp.float32,
     action_penalisation: bool = False,
@@ -253,9 +251,9 @@ def mpo_loss(
     sampled_actions: Array,
     sampled_q: Array,
     duals: MPODuals,
-    epsilon: float = EPSILON_TEMPERATURE,
-    epsilon_mean: float = EPSILON_MEAN,
-    epsilon_stddev: float = EPSILON_STDDEV,
+    epsilon: float = MPOConfig.epsilon,
+    epsilon_mean: float = MPOConfig.epsilon_mean,
+    epsilon_stddev: float = MPOConfig.epsilon_stddev,
     per_dim_constraining: bool = True,
     penalty_epsilon: float = 0.0,
     penalty_bound: float = 1.0,

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from agent_mpo import losses
+from agent_mpo.config import MPOConfig
 
 jax.config.update("jax_platform_name", "cpu")
 
@@ -23,7 +24,7 @@ def _rng(seed=0):
     return np.random.default_rng(seed)
 
 
-def _duals(temperature=losses.TEMPERATURE_INIT, alpha=losses.ALPHA_INIT, d=2):
+def _duals(temperature=MPOConfig.temperature_init, alpha=MPOConfig.alpha_init, d=2):
     return losses.init_duals(d, temperature_init=temperature, alpha_init=alpha)
 
 
@@ -138,7 +139,7 @@ def test_estep_weights_and_temperature_loss_by_hand():
     assert float(stats["loss_kl"]) == 0.0
     # loss_alpha = sum_d alpha_d * (eps_d - 0).
     np.testing.assert_allclose(
-        stats["loss_alpha"], losses.EPSILON_MEAN + losses.EPSILON_STDDEV, rtol=1e-5
+        stats["loss_alpha"], MPOConfig.epsilon_mean + MPOConfig.epsilon_stddev, rtol=1e-5
     )
     total = (
         stats["loss_policy"] + stats["loss_kl"] + stats["loss_alpha"] + stats["loss_temperature"]
