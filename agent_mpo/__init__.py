@@ -23,14 +23,12 @@ def load_params(path: str):
     checkpoint in a training logdir."""
     import jax
 
-    from agent_mpo import checkpoint, export
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
+    from agent_mpo import builder, checkpoint, export
 
     file, meta = export.resolve(path)
-    networks = Networks(meta["config"], action_dim=5)
+    networks = builder.make_networks(meta["config"])
     # Loading needs only the tree's structure and shapes: no parameters are initialised.
-    template = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
+    template = builder.state_template(networks)
     if meta["export"]:
         return networks, export.load_params(file, template.params)
     if os.path.isdir(path):
@@ -55,9 +53,9 @@ def load_actor(path: str, deterministic: bool = True, seed: int = 0):
     It acts fastest with one BLAS thread, which is the caller's to set
     (agent_mpo.process_settings.limit_blas_threads, or `with one_blas_thread():`).
     """
-    from agent_mpo.actor import Actor
+    from agent_mpo import builder
     networks, params = load_params(path)
-    return Actor(networks, params, deterministic=deterministic, seed=seed)
+    return builder.make_actor(networks, params, deterministic=deterministic, seed=seed)
 
 
 def actor_factory(path: str, deterministic: bool = True):
@@ -65,11 +63,11 @@ def actor_factory(path: str, deterministic: bool = True):
     (an export, a checkpoint or a logdir's newest) once. deterministic=True (default) acts
     with the mean; agent_mpo.held_out_ct measures both modes, sampled actors with seed 0.
     One BLAS thread is the caller's to set, as for load_actor."""
-    from agent_mpo.actor import Actor
+    from agent_mpo import builder
     networks, params = load_params(path)
 
     def make_actor(env, seed: int = 0):
-        return Actor(networks, params, deterministic=deterministic, seed=seed)
+        return builder.make_actor(networks, params, deterministic=deterministic, seed=seed)
 
     return make_actor
 

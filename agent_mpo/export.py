@@ -196,8 +196,7 @@ def resolve(path: str) -> tuple[str, dict[str, Any]]:
 def export(source: str, out: str, dtype: str = "float32") -> str:
     """Exports the training checkpoint `source` (a checkpoint file, or a logdir's newest
     good one) to `out` (a file, or FILE in the folder `out`); returns the file written."""
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
+    from agent_mpo import builder
     source = os.fspath(source)
     if os.path.isdir(source):
         found = None
@@ -212,8 +211,7 @@ def export(source: str, out: str, dtype: str = "float32") -> str:
             raise checkpoint.CheckpointError(f"{source}: no readable training checkpoint")
         source = found
     config = checkpoint.read_metadata(source)["config"]
-    networks = Networks(config, action_dim=5)
-    template = jax.eval_shape(lambda key: init_state(networks, key), jax.random.PRNGKey(0))
+    template = builder.state_template(builder.make_networks(config))
     state, config, counters = checkpoint.load(source, template)
     out = os.fspath(out)
     if os.path.isdir(out) or not out.endswith(".safetensors"):

@@ -46,9 +46,9 @@ def main(argv=None) -> int:
 
         from agent_mpo.actor import Actor, ActorGroup
         from agent_mpo.config import get_config
-        from agent_mpo.networks import Networks
+        from agent_mpo import builder
         config = get_config(args.preset).replace(action_repeat=1)
-        networks = Networks(config, action_dim=5)
+        networks = builder.make_networks(config)
         params = jax.device_get(networks.init(jax.random.PRNGKey(0)))
         rng = np.random.default_rng(0)
         rates = {b: [] for b in args.worlds}

@@ -24,7 +24,7 @@ import numpy as np
 import agent_mpo
 from agent_mpo.actor import Actor
 from agent_mpo.config import get_config
-from agent_mpo.networks import Networks
+from agent_mpo import builder
 from agent_mpo.process_settings import limit_blas_threads
 from goalcycle_suite import suite
 from goalcycle_suite.recording import RecordingEnvironment, read_trajectory
@@ -53,7 +53,7 @@ def main() -> None:
     args = parser.parse_args()
     limit_blas_threads()
     config = get_config(args.preset)
-    networks = Networks(config, 5)
+    networks = builder.make_networks(config)
     params = jax.device_get(networks.init(jax.random.PRNGKey(0)))
     actor = Actor(networks, params, deterministic=True)
     env = suite.load("goalcycle", "five_goals",

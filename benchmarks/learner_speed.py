@@ -58,7 +58,8 @@ from agent_mpo.actor import Actor
 from agent_mpo.process_settings import limit_blas_threads
 from agent_mpo.config import get_config
 from agent_mpo.learner import init_state, make_update
-from agent_mpo.networks import Networks, lstm_weights, lstm_unroll
+from agent_mpo import builder
+from agent_mpo.networks import lstm_weights, lstm_unroll
 
 
 def fake_batch(config, rng, length=None):
@@ -93,7 +94,7 @@ class Stepper:
 
 
 def learner_stepper(config):
-    networks = Networks(config, action_dim=5)
+    networks = builder.make_networks(config)
     state = init_state(networks, jax.random.PRNGKey(0))
     # The burn-in's steps are unrolled as well; samples count the trained steps only.
     batch, carry = fake_batch(config, np.random.default_rng(0), length=config.sequence_length)
@@ -136,7 +137,7 @@ def bare_lstm_stepper(config, implementation):
 
 
 def bare_network_stepper(config):
-    networks = Networks(config, action_dim=5)
+    networks = builder.make_networks(config)
     params = networks.init(jax.random.PRNGKey(0))["torso"]
     batch, carry = fake_batch(config, np.random.default_rng(0))
     batch = jax.device_put(batch)
@@ -152,7 +153,7 @@ def bare_network_stepper(config):
 def actor_steps_per_second(config, steps=2000):
     """Actor.select_action as the training actor calls it (NumPy, one BLAS thread)."""
     limit_blas_threads()
-    networks = Networks(config, action_dim=5)
+    networks = builder.make_networks(config)
     actor = Actor(networks, networks.init(jax.random.PRNGKey(0)), seed=1)
     observation = {"lidar": np.zeros((14, 14, 9), np.float32),
                    "prev_reward": np.zeros((), np.float32)}
