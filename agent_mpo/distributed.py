@@ -6,7 +6,7 @@ a replay buffer, a Learner and the Orchestrator):
   EnvWorker x K    (1 CPU each) steps --envs-per-actor worlds together (the one acting
                    loop, agent_mpo.acting_loop.TrainingWorlds: batched decisions), acting
                    on CPU with parameters fetched from the learner every
-                   PARAMETER_REFRESH_STEPS steps (only when a newer set was published);
+                   driver.PARAMETER_REFRESH_STEPS steps (only when a newer set was published);
                    cuts the experience into sequences (SequenceAdder) and ships them to
                    replay in one batch per chunk; after each parameter set's episodes,
                    runs the three training-CT episodes and reports them to the orchestrator.
@@ -25,8 +25,10 @@ to two chunks queued, so it never idles between them) and counts the steps of fi
 chunks only, so `--steps` is exact and the counters match what reached replay. A worker
 whose process dies (its chunk fails with RayActorError) is replaced by a new one, seeded
 differently; its unfinished chunks' steps are handed out again. The driver shows the
-progress bar, writes run.py's log rows, and checkpoints with checkpoint.save in the
-embedded mode's format (so either mode resumes the other's runs).
+progress bar, writes run.py's log rows (agent_mpo.driver: the score window, the row, the
+log and checkpoint timing, the progress text), and checkpoints with checkpoint.save in
+the embedded mode's format (so either mode resumes the other's runs). Every actor builds
+its part of the agent with agent_mpo.builder, as the embedded run does.
 
 Parameters and batches cross between processes as numpy arrays. Every actor states its
 CPUs; every process runs XLA without Eigen's matmul threads (XLA_FLAGS; the learner's
@@ -52,7 +54,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from agent_mpo import checkpoint
+from agent_mpo import checkpoint, driver
 from agent_mpo.config import MPOConfig
 from agent_mpo.ray_cluster import (
     LEARNER_CPUS, ORCHESTRATOR_CPUS, REPLAY_CPUS, WORKER_CPUS, actor_env, cpus_needed,
@@ -60,7 +62,6 @@ from agent_mpo.ray_cluster import (
 
 CHUNK_STEPS_PER_ENV = 200       # environment steps per run() call, per environment
 QUEUED_CHUNKS = 2               # run() calls queued per worker
-PARAMETER_REFRESH_STEPS = 100   # a worker's steps between checks for new parameters
 PREFETCH_BATCHES = 2            # learner sample requests in flight
 MAX_CONSECUTIVE_DEATHS = 3      # a worker that dies this often without a finished chunk stops the run
 STOP_TIMEOUT_S = 60.0           # how long shutdown waits for the workers' last chunks
@@ -103,11 +104,11 @@ class ReplayActor:
     """The replay actor: a SequenceReplay with the learner's rate limits."""
 
     def __init__(self, config_json: dict, seed: int):
-        from agent_mpo.replay import RateLimiter, make_replay
+        from agent_mpo import builder
         config = MPOConfig.from_json(config_json)
         self._config = config
-        self._replay = make_replay(config, seed)
-        self._limiter = RateLimiter.for_config(config)
+        self._replay = builder.make_replay(config, seed)
+        self._limiter = builder.make_rate_limiter(config)
 
     def insert(self, fields: dict[str, np.ndarray], states: np.ndarray) -> int:
         for i in range(len(states)):
@@ -170,18 +171,14 @@ class LearnerActor:
     """The learner actor: a Learner stepping in a thread; parameters published as numpy."""
 
     def __init__(self, config_json: dict, seed: int, state, replay):
-        from agent_mpo.learner import Learner, init_state
-        from agent_mpo.networks import Networks
+        from agent_mpo import builder
         config = MPOConfig.from_json(config_json)
         self._config = config
-        networks = Networks(config, action_dim=5)
-        if state is None:
-            state = jax.jit(init_state, static_argnums=0)(networks, jax.random.PRNGKey(seed))
-        else:
-            state = jax.device_put(state)
+        networks = builder.make_networks(config)
         self._stop = threading.Event()
         self._feed = _ReplayFeed(replay, config.batch_size, self._stop)
-        self._learner = Learner(networks, self._feed, state=state)
+        self._learner = builder.make_learner(
+            networks, self._feed, None if state is None else jax.device_put(state), seed)
         self._state_lock = threading.Lock()   # an update vs a state fetch
         self._publish_lock = threading.Lock()
         self._version = 0
@@ -317,15 +314,13 @@ class EnvWorker:
                  replay, learner, orchestrator):
         import ray
 
+        from agent_mpo import builder
         from agent_mpo.acting_loop import training_worlds
-        from agent_mpo.actor import Actor
         from agent_mpo.process_settings import limit_blas_threads
-        from agent_mpo.networks import Networks
-        from agent_mpo.replay import make_adder
         limit_blas_threads()  # this worker's own process
         self._config = config = MPOConfig.from_json(config_json)
         self._replay, self._learner = replay, learner
-        self._networks = Networks(config, action_dim=5)
+        self._networks = builder.make_networks(config)
         self._stop = threading.Event()
         self._seed, self._index, self._incarnation = seed, index, incarnation
         version, (ref,) = ray.get(learner.get_variables.remote(-1))
@@ -335,17 +330,18 @@ class EnvWorker:
         self._progress = _WorkerProgress(self._stop)
         remote_orchestrator = _RemoteOrchestrator(orchestrator)
         self._worlds = training_worlds(
-            config, lambda slot: Actor(self._networks, lambda: self._params,
-                                       adder=make_adder(self._outbox, config),
-                                       seed=worker_seed(seed, index, incarnation, slot)),
+            config, lambda slot: builder.make_actor(
+                self._networks, lambda: self._params,
+                adder=builder.make_adder(self._outbox, config),
+                seed=worker_seed(seed, index, incarnation, slot)),
             remote_orchestrator, self._progress, self._make_ct_actor)
         self._rounds = 0  # this incarnation's steps of all its worlds (for the refresh period)
-        self._refresh_rounds = max(1, PARAMETER_REFRESH_STEPS // config.envs_per_actor)
+        self._refresh_rounds = max(1, driver.PARAMETER_REFRESH_STEPS // config.envs_per_actor)
 
     def _make_ct_actor(self, assignment):
-        from agent_mpo.actor import Actor
+        from agent_mpo import builder
         seed = worker_seed(self._seed, self._index, self._incarnation, 1000 + assignment.index)
-        return Actor(self._networks, self._params, seed=seed)
+        return builder.make_actor(self._networks, self._params, seed=seed)
 
     def pid(self) -> int:
         return os.getpid()
@@ -483,28 +479,14 @@ class _Cluster:
                 print(f"note: {error}", file=sys.stderr)
 
 
-def _load(config: MPOConfig, logdir: str, seed: int, warm_start: str | None = None):
-    """(counters, learner state or None, orchestrator state or None) from --logdir's newest
-    good checkpoint or the --warm-start one (checkpoint.restore): the embedded mode's
-    Training.__init__, without building anything."""
-    from agent_mpo.learner import init_state
-    from agent_mpo.networks import Networks
-    networks = Networks(config, action_dim=5)
-    key = jax.random.PRNGKey(seed)
-    template = jax.eval_shape(lambda k: init_state(networks, k), key)
-    fresh = lambda: jax.device_get(jax.jit(init_state, static_argnums=0)(networks, key))
-    state, counters, orchestrator_state, _ = checkpoint.restore(logdir, template, warm_start,
-                                                                fresh=fresh)
-    return counters, state, orchestrator_state
-
-
 def train_distributed(args, config: MPOConfig) -> int:
     """run.py --distributed ray: trains until --steps environment steps; 0 on success."""
-    for name in ("num_actors",):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
-    counters, state, orchestrator_state = _load(config, args.logdir, args.seed,
-                                                args.warm_start)
+    if args.num_actors < 1:
+        raise ValueError(f"--num-actors={args.num_actors} must be >= 1")
+    from agent_mpo import builder
+    # Where the run starts, as the embedded run's: the learner actor builds the state.
+    state, counters, orchestrator_state = builder.restore_or_init(
+        builder.make_networks(config), args.logdir, args.seed, args.warm_start)
     if counters["env_steps"] >= args.steps:
         print(f"{args.logdir} already holds {counters['env_steps']:,} environment steps "
               f"(--steps={args.steps:,}): nothing to train")
@@ -532,7 +514,6 @@ def train_distributed(args, config: MPOConfig) -> int:
     if threading.current_thread() is threading.main_thread() and on_sigterm is not None:
         signal.signal(signal.SIGTERM, on_sigterm)
     import ray
-    import tqdm
     available = ray.cluster_resources().get("CPU", 0)
     if available < cpus_needed(args.num_actors):
         print(f"warning: the Ray cluster has {available:g} CPUs and the actors state "
@@ -544,8 +525,7 @@ def train_distributed(args, config: MPOConfig) -> int:
 
     from agent_mpo.scalar_log import ScalarLog
     log = ScalarLog(args.logdir)
-    bar = tqdm.tqdm(total=args.steps, initial=counters["env_steps"], unit="step",
-                    dynamic_ncols=True)
+    bar = driver.progress_bar(args.steps, counters["env_steps"])
     progress = _Progress(counters)
     cluster = None
     errors: list[BaseException] = []
@@ -580,16 +560,13 @@ class _Progress:
 
     def __init__(self, counters: dict):
         self.counters = counters
-        self.recent_scores: list[float] = []
-        self.recent_coplayer_in_lidar: list[float] = []
+        self.window = driver.ScoreWindow()
 
     def add(self, result: dict) -> None:
         self.counters["env_steps"] += result["steps"]
         self.counters["episodes"] += result["episodes"]
         self.counters["ct_steps"] += result["ct_steps"]
-        self.recent_scores = (self.recent_scores + list(result["scores"]))[-20:]
-        self.recent_coplayer_in_lidar = (self.recent_coplayer_in_lidar
-                                         + list(result["coplayer_in_lidar"]))[-20:]
+        self.window.add(result["scores"], result["coplayer_in_lidar"])
 
 
 def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
@@ -599,8 +576,7 @@ def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
     from ray.exceptions import RayActorError, RayTaskError
     counters = progress.counters
     chunk = CHUNK_STEPS_PER_ENV * cluster.config.envs_per_actor
-    start_steps, start_time = counters["env_steps"], time.time()
-    last_log = last_checkpoint = time.time()
+    clock = driver.Clock(counters["env_steps"], args.log_every, args.checkpoint_every)
     learner_steps, metrics, moved = 0, {}, []
     orchestrator, moved_before = ray.get(cluster.orchestrator.poll.remote())
     moved.extend(moved_before)
@@ -642,29 +618,17 @@ def _drive(cluster: _Cluster, args, progress: _Progress, log, bar) -> None:
             learner_steps, metrics = status["steps"], status["metrics"]
             moved.extend(new_moves)
         steps = counters["env_steps"]
-        scores = progress.recent_scores
-        score = float(np.mean(scores)) if scores else float("nan")
-        bar.update(steps - bar.n)
-        bar.set_postfix(score=f"{score:.1f}",
-                        ct=f"{orchestrator.get('training_ct', float('nan')):.2f}",
-                        learner=learner_steps,
-                        critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
-                        policy=f"{metrics.get('policy_loss', float('nan')):.3f}",
-                        refresh=False)
+        score = progress.window.score()
+        driver.show_progress(bar, steps, score, orchestrator, learner_steps, metrics,
+                             refresh=False)
         now = time.time()
-        if now - last_log >= args.log_every or moved:
-            last_log = now
-            seen = progress.recent_coplayer_in_lidar
-            row = {"env_steps": steps, "learner_steps": learner_steps,
-                   "episodes": counters["episodes"], "score": score,
-                   "acting_coplayer_in_lidar": float(np.mean(seen)) if seen else float("nan"),
-                   "steps_per_second": (steps - start_steps) / max(now - start_time, 1e-9),
-                   **metrics, **orchestrator, "worker_restarts": cluster.restarts}
-            if moved:
-                row["adr_moved"], moved = moved, []
-            log.write(row)
-        if now - last_checkpoint >= args.checkpoint_every:
-            last_checkpoint = now
+        if clock.log_due(now, force=bool(moved)):
+            log.write(driver.log_row(
+                steps, learner_steps, counters["episodes"], score,
+                progress.window.coplayer_seen(), clock.steps_per_second(steps, now), metrics,
+                orchestrator, moved, after_orchestrator={"worker_restarts": cluster.restarts}))
+            moved = []
+        if clock.checkpoint_due(now):
             _save(cluster, args, counters)
     bar.update(counters["env_steps"] - bar.n)
 

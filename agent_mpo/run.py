@@ -12,7 +12,13 @@ Training tasks come from the orchestrator (agent_mpo.adr): a parameter set is ke
 config.episodes_per_task episodes, then the three training-CT episodes run with the
 current policy and a new set is drawn (ADR, DR or fixed for the ADR ablations; the
 preset's task otherwise). Its state (ADR ranges and queues) is checkpointed with the rest.
-`--distributed ray` runs the same pieces as Ray actors (agent_mpo.distributed).
+`--distributed ray` runs the same pieces as Ray actors (agent_mpo.distributed). Both
+build the agent with agent_mpo.builder and share their driver's pieces (score window, log
+row, log and checkpoint timing, progress text: agent_mpo.driver).
+
+Read top to bottom: the command line (parse_args, main), the run's configuration and
+logdir, the embedded run (train_embedded: the main thread's loop), its shared state
+(Training) and its two threads (act, learn).
 """
 
 from __future__ import annotations
@@ -31,19 +37,13 @@ if __package__ in (None, ""):  # `python agent_mpo/run.py` from the repository r
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
-import numpy as np
-import tqdm
 
-from agent_mpo import checkpoint
+from agent_mpo import builder, checkpoint, driver
 from agent_mpo.acting_loop import training_worlds
-from agent_mpo.actor import Actor
 from agent_mpo.process_settings import apply_xla_flags, limit_blas_threads
 from agent_mpo.adr import Orchestrator
 from agent_mpo.config import (ALL_ABLATIONS, CONFIG_CHANGES, PRESETS, RESUME_CHANGEABLE,
                               MPOConfig, get_config, parse_overrides)
-from agent_mpo.learner import Learner, init_state
-from agent_mpo.networks import Networks
-from agent_mpo.replay import RateLimiter, make_adder, make_replay
 from agent_mpo.scalar_log import ScalarLog
 
 
@@ -136,188 +136,64 @@ def parse_args(argv=None):
     if args.seed < 0:
         parser.error(f"--seed={args.seed} must be >= 0")
     try:  # a bad override fails here, before anything is written, a task parameter too
-        config = get_config(args.preset, args.ablation)
-        if args.task:
-            config = config.replace(task=args.task)
-        config = config.replace(**parse_overrides(args.overrides, config))
+        args.config = requested_config(args)
         from goalcycle_suite import suite
-        suite.task_params(config.task, **config.task_kwargs())
+        suite.task_params(args.config.task, **args.config.task_kwargs())
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     return args
 
 
-class Training:
-    """The shared state of one embedded run: replay, learner, counters and stop flag. It is
-    also the acting loop's Progress and Orchestrator (thread-safe, under `lock`)."""
-
-    def __init__(self, config: MPOConfig, logdir: str, seed: int,
-                 warm_start: str | None = None, export_to: str | None = None):
-        self.config = config
-        self.logdir = logdir
-        self.export_to = export_to
-        self.networks = Networks(config, action_dim=5)
-        self.replay = make_replay(config, seed)
-        self.rate_limiter = RateLimiter.for_config(config)
-        key = jax.random.PRNGKey(seed)
-        # Loading needs only the state's structure and shapes; a fresh state is initialised
-        # as one compiled computation (op by op took ~6 s on the 2-core machine).
-        template = jax.eval_shape(lambda k: init_state(self.networks, k), key)
-        fresh = lambda: jax.device_get(jax.jit(init_state, static_argnums=0)(self.networks, key))
-        state, self.counters, saved_orchestrator, _ = checkpoint.restore(
-            logdir, template, warm_start, fresh=fresh)
-        self.orchestrator = Orchestrator(config, seed)
-        if saved_orchestrator is not None:
-            self.orchestrator.load_state_dict(saved_orchestrator)
-        if state is None:
-            state = jax.jit(init_state, static_argnums=0)(self.networks, key)
-        self.learner = Learner(self.networks, self.replay, state=state)
-        self.stop = threading.Event()
-        self.lock = threading.Lock()        # counters and scores (the actor, every step)
-        self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
-        self.recent_scores: list[float] = []
-        self.recent_coplayer_in_lidar: list[float] = []  # per episode, share of its steps
-        # What the main thread shows and logs, handed over without it taking a lock: a
-        # KeyboardInterrupt between a lock's acquire and its `with` body can leave the lock
-        # held (CPython bpo-29988), and the actor thread would then wait for it forever.
-        self.orchestrator_scalars = self.orchestrator.scalars()  # replaced, never mutated
-        self.moved_boundaries: queue.SimpleQueue = queue.SimpleQueue()  # ADR updates to log
-        self.errors: list[BaseException] = []
-
-    def save(self) -> str:
-        with self.state_lock, self.lock:
-            counters = {**self.counters, "orchestrator": self.orchestrator.state_dict()}
-            # Copied to host under the lock: the next update donates the device buffers.
-            state = jax.device_get(self.learner.state)
-        path = checkpoint.save(self.logdir, state, self.config, counters)
-        if self.export_to is not None:  # the small file a run can be committed as
-            from agent_mpo import export
-            export.write(os.path.join(self.export_to, export.FILE), state, self.config,
-                         counters, source=path)
-        return path
-
-    # ---- the acting loop's Progress and Orchestrator (agent_mpo.acting_loop) ----------
-
-    def stop_requested(self) -> bool:
-        return self.stop.is_set()
-
-    def count_step(self) -> None:
-        with self.lock:
-            self.counters["env_steps"] += 1
-
-    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
-        with self.lock:
-            self.counters["episodes"] += 1
-            self.recent_scores = (self.recent_scores + [score])[-20:]
-            self.recent_coplayer_in_lidar = (self.recent_coplayer_in_lidar
-                                             + [coplayer_in_lidar])[-20:]
-
-    def count_ct_step(self) -> None:
-        with self.lock:
-            self.counters["ct_steps"] += 1
-
-    def next_assignment(self):
-        with self.lock:
-            assignment = self.orchestrator.next_assignment(self.counters["env_steps"])
-            self.orchestrator_scalars = self.orchestrator.scalars()
-        return assignment
-
-    def report(self, assignment, ct) -> dict:
-        with self.lock:
-            moved = self.orchestrator.report(assignment, ct)
-            self.orchestrator_scalars = self.orchestrator.scalars()
-        if moved:
-            self.moved_boundaries.put(moved)
-        return moved
-
-
-PARAMETER_REFRESH_STEPS = 100  # the actor's steps between taking the learner's newest
-
-
-def act(training: Training, seed: int, total_steps: int, make_env=None) -> None:
-    """The actor thread: the acting loop in config.envs_per_actor worlds until --steps
-    (the last episodes stop at the step budget), taking the learner's parameters every
-    100 steps and waiting while the learner is behind config.samples_per_insert."""
-    try:
-        config = training.config
-        # World k's actor is seeded seed + k: one world acts as the single-world run did.
-        worlds = training_worlds(
-            config, lambda k: Actor(training.networks, training.learner.get_variables,
-                                    adder=make_adder(training.replay, config), seed=seed + k),
-            orchestrator=training, progress=training,
-            # The training-CT episodes use the current policy as it acts in training.
-            make_ct_actor=lambda assignment: Actor(
-                training.networks, training.learner.get_variables(), seed=seed),
-            make_env=make_env)
-        refresh_rounds = max(1, PARAMETER_REFRESH_STEPS // config.envs_per_actor)
-        limiter, replay = training.rate_limiter, training.replay
-        rounds = 0
-        try:
-            while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
-                if not limiter.can_insert(len(replay), replay.inserted):
-                    time.sleep(0.002)  # the learner is behind samples_per_insert
-                    continue
-                worlds.step()
-                rounds += 1
-                if rounds % refresh_rounds == 0:
-                    worlds.update()
-        finally:
-            worlds.close()
-    except BaseException as e:  # surfaced by the main thread
-        training.errors.append(e)
-        training.stop.set()
-
-
-def learn(training: Training) -> None:
-    """The learner thread: wait for data, then update as fast as replay allows."""
-    try:
-        config = training.config
-        limiter, replay = training.rate_limiter, training.replay
-        while not training.stop.is_set():
-            if not limiter.can_sample(len(replay), replay.inserted, config.batch_size):
-                time.sleep(0.01)  # not enough data yet, or ahead of the actor
-                continue
-            with training.state_lock:
-                training.learner.step()
-            limiter.sampled += config.batch_size
-            if training.learner.steps % config.param_sync_period == 0:
-                training.learner.publish()
-    except BaseException as e:
-        training.errors.append(e)
-        training.stop.set()
-
-
-def _report_if_stuck(seconds: float) -> None:
-    """A shutdown that takes this long is stuck: print every thread's stack to the
-    process's stderr then (and go on waiting). Not available without a real stderr."""
-    try:
-        faulthandler.dump_traceback_later(seconds, exit=False, file=sys.__stderr__)
-    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation: no fileno
-        pass
-
-
-def stop_on_sigterm() -> None:
-    """`kill` (SIGTERM) stops a run as Ctrl-C does, with a final checkpoint."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, handler)
-        # Ctrl-C must reach the run even when it was started from a process that ignores
-        # or blocks SIGINT (a background job of a script; both are inherited through exec).
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-
-
-def resolve_config(args) -> MPOConfig:
-    """The run's configuration: the preset and ablation, or the one saved in --logdir
-    (with the --set changes a resumed run may take)."""
+def requested_config(args) -> MPOConfig:
+    """The configuration the command line asks for: the preset and ablation, --task, the
+    --set overrides and --envs-per-actor (before a resumed run's saved one replaces it)."""
     config = get_config(args.preset, args.ablation)
     if args.task:
         config = config.replace(task=args.task)
     config = config.replace(**parse_overrides(args.overrides, config))
     if args.envs_per_actor is not None:
         config = config.replace(envs_per_actor=args.envs_per_actor)
-    return prepare_logdir(config, args.logdir, args.overrides)
+    return config
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    apply_xla_flags()  # before the first JAX computation of this process
+    stop_on_sigterm()
+    try:
+        config = resolve_config(args)
+    except ValueError as error:  # a change the saved run cannot take; nothing was written
+        print(f"run.py: error: {error}", file=sys.stderr)
+        return 2
+    if args.distributed == "ray":
+        from agent_mpo.distributed import train_distributed
+        try:
+            return train_distributed(args, config)
+        except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
+            print(f"run.py: error: {error}", file=sys.stderr)
+            return 2
+
+    limit_blas_threads()
+    make_env = None
+    if args.expert_checkpoint is not None:
+        make_env = expert_training_env(args.expert_checkpoint)
+        with open(os.path.join(args.logdir, "expert.json"), "w") as f:
+            json.dump({"expert_checkpoint": os.path.abspath(args.expert_checkpoint)}, f)
+        print(f"expert: the agent of {args.expert_checkpoint} drives the first co-player")
+    try:
+        return train_embedded(config, args.logdir, args.steps, seed=args.seed,
+                              log_every=args.log_every, checkpoint_every=args.checkpoint_every,
+                              make_env=make_env, warm_start=args.warm_start,
+                              export_to=args.export_to)
+    except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
+        print(f"run.py: error: {error}", file=sys.stderr)
+        return 2
+
+
+def resolve_config(args) -> MPOConfig:
+    """The run's configuration: the preset and ablation, or the one saved in --logdir
+    (with the --set changes a resumed run may take)."""
+    return prepare_logdir(args.config, args.logdir, args.overrides)
 
 
 def prepare_logdir(config: MPOConfig, logdir: str, overrides: list[str] = ()) -> MPOConfig:
@@ -374,40 +250,6 @@ def _jsonable(value):
     return list(value) if isinstance(value, tuple) else value
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    apply_xla_flags()  # before the first JAX computation of this process
-    stop_on_sigterm()
-    try:
-        config = resolve_config(args)
-    except ValueError as error:  # a change the saved run cannot take; nothing was written
-        print(f"run.py: error: {error}", file=sys.stderr)
-        return 2
-    if args.distributed == "ray":
-        from agent_mpo.distributed import train_distributed
-        try:
-            return train_distributed(args, config)
-        except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
-            print(f"run.py: error: {error}", file=sys.stderr)
-            return 2
-
-    limit_blas_threads()
-    make_env = None
-    if args.expert_checkpoint is not None:
-        make_env = expert_training_env(args.expert_checkpoint)
-        with open(os.path.join(args.logdir, "expert.json"), "w") as f:
-            json.dump({"expert_checkpoint": os.path.abspath(args.expert_checkpoint)}, f)
-        print(f"expert: the agent of {args.expert_checkpoint} drives the first co-player")
-    try:
-        return train_embedded(config, args.logdir, args.steps, seed=args.seed,
-                              log_every=args.log_every, checkpoint_every=args.checkpoint_every,
-                              make_env=make_env, warm_start=args.warm_start,
-                              export_to=args.export_to)
-    except checkpoint.CheckpointError as error:  # a warm start whose networks do not fit
-        print(f"run.py: error: {error}", file=sys.stderr)
-        return 2
-
-
 def expert_training_env(path: str):
     """`make_env(config, assignment)` for train_embedded: the suite's training world with
     the agent of checkpoint `path` driving the first co-player (the expert) on its own
@@ -449,10 +291,9 @@ def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
     for thread in threads:
         thread.start()
 
-    start_steps, start_time = training.counters["env_steps"], time.time()
+    clock = driver.Clock(training.counters["env_steps"], log_every, checkpoint_every)
     wall_before = training.counters.get("wall_seconds", 0.0)  # earlier sessions' training time
-    last_log = last_checkpoint = time.time()
-    bar = tqdm.tqdm(total=steps, initial=start_steps, unit="step", dynamic_ncols=True)
+    bar = driver.progress_bar(steps, clock.start_steps)
     try:
         # The actor thread ends at the step budget, after the last finished set's CT; the
         # pass that sees it ended writes the last row.
@@ -461,35 +302,22 @@ def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
             time.sleep(0.5)
             finished = training.stop.is_set() or not threads[0].is_alive()
             done = training.counters["env_steps"]
-            bar.update(done - bar.n)
             metrics = {k: float(v) for k, v in training.learner.last_metrics.items()}
-            scores = training.recent_scores
-            score = float(np.mean(scores)) if scores else float("nan")
-            seen = training.recent_coplayer_in_lidar
+            score, seen = training.window.score(), training.window.coplayer_seen()
             orchestrator = training.orchestrator_scalars
             moved = []
             while not training.moved_boundaries.empty():
                 moved.append(training.moved_boundaries.get())
-            bar.set_postfix(score=f"{score:.1f}", ct=f"{orchestrator.get('training_ct', float('nan')):.2f}",
-                            learner=training.learner.steps,
-                            critic=f"{metrics.get('critic_loss', float('nan')):.3f}",
-                            policy=f"{metrics.get('policy_loss', float('nan')):.3f}")
+            driver.show_progress(bar, done, score, orchestrator, training.learner.steps, metrics)
             now = time.time()
             with training.lock:
-                training.counters["wall_seconds"] = wall_before + now - start_time
-            if now - last_log >= log_every or moved or finished:
-                last_log = now
-                row = {"env_steps": done, "learner_steps": training.learner.steps,
-                       "episodes": training.counters["episodes"], "score": score,
-                       "acting_coplayer_in_lidar": float(np.mean(seen)) if seen else float("nan"),
-                       "steps_per_second": (done - start_steps) / max(now - start_time, 1e-9),
-                       "wall_seconds": training.counters["wall_seconds"],
-                       **metrics, **orchestrator}
-                if moved:
-                    row["adr_moved"] = moved
-                log.write(row)
-            if now - last_checkpoint >= checkpoint_every:
-                last_checkpoint = now
+                training.counters["wall_seconds"] = wall_before + now - clock.start_time
+            if clock.log_due(now, force=bool(moved) or finished):
+                log.write(driver.log_row(
+                    done, training.learner.steps, training.counters["episodes"], score, seen,
+                    clock.steps_per_second(done, now), metrics, orchestrator, moved,
+                    before_metrics={"wall_seconds": training.counters["wall_seconds"]}))
+            if clock.checkpoint_due(now):
                 training.save()
     except KeyboardInterrupt:
         print("\ninterrupted: saving a checkpoint")
@@ -506,6 +334,155 @@ def train_embedded(config: MPOConfig, logdir: str, steps: int, seed: int = 0,
     if training.errors:
         raise training.errors[0]
     return 0
+
+
+class Training:
+    """The shared state of one embedded run: replay, learner, counters and stop flag. It is
+    also the acting loop's Progress and Orchestrator (thread-safe, under `lock`)."""
+
+    def __init__(self, config: MPOConfig, logdir: str, seed: int,
+                 warm_start: str | None = None, export_to: str | None = None):
+        self.config = config
+        self.logdir = logdir
+        self.export_to = export_to
+        self.networks = builder.make_networks(config)
+        self.replay = builder.make_replay(config, seed)
+        self.rate_limiter = builder.make_rate_limiter(config)
+        state, self.counters, saved_orchestrator = builder.restore_or_init(
+            self.networks, logdir, seed, warm_start)
+        self.orchestrator = Orchestrator(config, seed)
+        if saved_orchestrator is not None:
+            self.orchestrator.load_state_dict(saved_orchestrator)
+        self.learner = builder.make_learner(self.networks, self.replay, state, seed)
+        self.stop = threading.Event()
+        self.lock = threading.Lock()        # counters and scores (the actor, every step)
+        self.state_lock = threading.Lock()  # the learner's state (a step vs a checkpoint)
+        self.window = driver.ScoreWindow()  # the last episodes' scores, read by the main thread
+        # What the main thread shows and logs, handed over without it taking a lock: a
+        # KeyboardInterrupt between a lock's acquire and its `with` body can leave the lock
+        # held (CPython bpo-29988), and the actor thread would then wait for it forever.
+        self.orchestrator_scalars = self.orchestrator.scalars()  # replaced, never mutated
+        self.moved_boundaries: queue.SimpleQueue = queue.SimpleQueue()  # ADR updates to log
+        self.errors: list[BaseException] = []
+
+    def save(self) -> str:
+        with self.state_lock, self.lock:
+            counters = {**self.counters, "orchestrator": self.orchestrator.state_dict()}
+            # Copied to host under the lock: the next update donates the device buffers.
+            state = jax.device_get(self.learner.state)
+        path = checkpoint.save(self.logdir, state, self.config, counters)
+        if self.export_to is not None:  # the small file a run can be committed as
+            from agent_mpo import export
+            export.write(os.path.join(self.export_to, export.FILE), state, self.config,
+                         counters, source=path)
+        return path
+
+    # ---- the acting loop's Progress and Orchestrator (agent_mpo.acting_loop) ----------
+
+    def stop_requested(self) -> bool:
+        return self.stop.is_set()
+
+    def count_step(self) -> None:
+        with self.lock:
+            self.counters["env_steps"] += 1
+
+    def count_episode(self, score: float, coplayer_in_lidar: float) -> None:
+        with self.lock:
+            self.counters["episodes"] += 1
+            self.window.add([score], [coplayer_in_lidar])
+
+    def count_ct_step(self) -> None:
+        with self.lock:
+            self.counters["ct_steps"] += 1
+
+    def next_assignment(self):
+        with self.lock:
+            assignment = self.orchestrator.next_assignment(self.counters["env_steps"])
+            self.orchestrator_scalars = self.orchestrator.scalars()
+        return assignment
+
+    def report(self, assignment, ct) -> dict:
+        with self.lock:
+            moved = self.orchestrator.report(assignment, ct)
+            self.orchestrator_scalars = self.orchestrator.scalars()
+        if moved:
+            self.moved_boundaries.put(moved)
+        return moved
+
+
+def act(training: Training, seed: int, total_steps: int, make_env=None) -> None:
+    """The actor thread: the acting loop in config.envs_per_actor worlds until --steps
+    (the last episodes stop at the step budget), taking the learner's parameters every
+    100 steps and waiting while the learner is behind config.samples_per_insert."""
+    try:
+        config = training.config
+        # World k's actor is seeded seed + k: one world acts as the single-world run did.
+        worlds = training_worlds(
+            config, lambda k: builder.make_actor(
+                training.networks, training.learner.get_variables,
+                adder=builder.make_adder(training.replay, config), seed=seed + k),
+            orchestrator=training, progress=training,
+            # The training-CT episodes use the current policy as it acts in training.
+            make_ct_actor=lambda assignment: builder.make_actor(
+                training.networks, training.learner.get_variables(), seed=seed),
+            make_env=make_env)
+        refresh_rounds = max(1, driver.PARAMETER_REFRESH_STEPS // config.envs_per_actor)
+        limiter, replay = training.rate_limiter, training.replay
+        rounds = 0
+        try:
+            while not training.stop.is_set() and training.counters["env_steps"] < total_steps:
+                if not limiter.can_insert(len(replay), replay.inserted):
+                    time.sleep(0.002)  # the learner is behind samples_per_insert
+                    continue
+                worlds.step()
+                rounds += 1
+                if rounds % refresh_rounds == 0:
+                    worlds.update()
+        finally:
+            worlds.close()
+    except BaseException as e:  # surfaced by the main thread
+        training.errors.append(e)
+        training.stop.set()
+
+
+def learn(training: Training) -> None:
+    """The learner thread: wait for data, then update as fast as replay allows."""
+    try:
+        config = training.config
+        limiter, replay = training.rate_limiter, training.replay
+        while not training.stop.is_set():
+            if not limiter.can_sample(len(replay), replay.inserted, config.batch_size):
+                time.sleep(0.01)  # not enough data yet, or ahead of the actor
+                continue
+            with training.state_lock:
+                training.learner.step()
+            limiter.sampled += config.batch_size
+            if training.learner.steps % config.param_sync_period == 0:
+                training.learner.publish()
+    except BaseException as e:
+        training.errors.append(e)
+        training.stop.set()
+
+
+def stop_on_sigterm() -> None:
+    """`kill` (SIGTERM) stops a run as Ctrl-C does, with a final checkpoint."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+        # Ctrl-C must reach the run even when it was started from a process that ignores
+        # or blocks SIGINT (a background job of a script; both are inherited through exec).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def _report_if_stuck(seconds: float) -> None:
+    """A shutdown that takes this long is stuck: print every thread's stack to the
+    process's stderr then (and go on waiting). Not available without a real stderr."""
+    try:
+        faulthandler.dump_traceback_later(seconds, exit=False, file=sys.__stderr__)
+    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation: no fileno
+        pass
 
 
 if __name__ == "__main__":
