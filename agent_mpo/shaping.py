@@ -32,31 +32,35 @@ def shaping_bonus(scale: float, gamma: float, phi: float, next_phi: float) -> fl
     return scale * (gamma * next_phi - phi)
 
 
-class ShapedTowardsNextGoal(EnvironmentWrapper):
-    """Adds "shaping_bonus" (F of the step that led here, 0 after a reset) to the
-    observations of an environment wrapped in goalcycle_suite.wrappers.GoalSensor."""
+class PotentialShaping(EnvironmentWrapper):
+    """Adds "shaping_bonus", F = scale (gamma phi(s') - phi(s)) of the step that led
+    here (0 after a reset), to the observations; subclasses give `potential(observation)`.
+    A potential of None (undefined in that state) gives no bonus on either transition
+    that touches it."""
 
     def __init__(self, env, scale: float, gamma: float):
         super().__init__(env)
         if not scale > 0:
             raise ValueError(f"scale={scale!r} must be > 0 (reward per metre)")
         self._scale, self._gamma = float(scale), float(gamma)
-        self._phi = 0.0
+        self._phi = None
 
-    def _potential(self, observation) -> float:
-        return potential(observation["paying_goal_distance"], observation["avatar_visible"])
+    def potential(self, observation) -> float | None:
+        raise NotImplementedError
 
     def reset(self):
         timestep = self._env.reset()
-        self._phi = self._potential(timestep.observation)
+        self._phi = self.potential(timestep.observation)
         return timestep._replace(observation={**timestep.observation,
                                               SHAPING_BONUS: np.float32(0.0)})
 
     def step(self, action):
         timestep = self._env.step(action)
-        phi = self._potential(timestep.observation)
-        bonus = shaping_bonus(self._scale, self._gamma, self._phi, phi)
+        phi = self.potential(timestep.observation)
+        bonus = (0.0 if phi is None or self._phi is None
+                 else shaping_bonus(self._scale, self._gamma, self._phi, phi))
         self._phi = phi
+        # Beside the reward, not in it: the previous-reward input never sees the shaping.
         return timestep._replace(observation={**timestep.observation,
                                               SHAPING_BONUS: np.float32(bonus)})
 
@@ -64,3 +68,10 @@ class ShapedTowardsNextGoal(EnvironmentWrapper):
         from dm_env import specs
         return {**self._env.observation_spec(),
                 SHAPING_BONUS: specs.Array((), np.float32, SHAPING_BONUS)}
+
+
+class ShapedTowardsNextGoal(PotentialShaping):
+    """The memory shaping, for an environment wrapped in goalcycle_suite.wrappers.GoalSensor."""
+
+    def potential(self, observation) -> float:
+        return potential(observation["paying_goal_distance"], observation["avatar_visible"])

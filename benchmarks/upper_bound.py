@@ -35,41 +35,22 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from agent_mpo.shaping import SHAPING_BONUS  # noqa: E402
-from goalcycle_suite.wrappers import EnvironmentWrapper  # noqa: E402
+from agent_mpo.shaping import PotentialShaping  # noqa: E402
 
 SHAPING = 0.3  # reward per metre closed on the expert
 
 
-class ShapedTowardsExpert(EnvironmentWrapper):
-    """A training world whose reward also pays for closing in on the visible co-player."""
+class ShapedTowardsExpert(PotentialShaping):
+    """A training world whose stored return also pays for closing in on the visible
+    co-player: phi = -(its distance), undefined while it is hidden."""
 
     def __init__(self, env, gamma: float, scale: float = SHAPING):
-        super().__init__(env)
-        self._gamma, self._scale = gamma, scale
-        self._potential = None
+        super().__init__(env, scale, gamma)
 
-    def _phi(self, observation):
+    def potential(self, observation):
         if float(observation["avatar_visible"]) < 0.5:
             return None
         return -float(np.linalg.norm(observation["avatar"]))
-
-    def reset(self):
-        timestep = self._env.reset()
-        self._potential = self._phi(timestep.observation)
-        return timestep._replace(observation={**timestep.observation,
-                                              SHAPING_BONUS: np.float32(0.0)})
-
-    def step(self, action):
-        timestep = self._env.step(action)
-        potential = self._phi(timestep.observation)
-        bonus = 0.0
-        if potential is not None and self._potential is not None:
-            bonus = self._scale * (self._gamma * potential - self._potential)
-        self._potential = potential
-        # Beside the reward, not in it: the previous-reward input never sees the shaping.
-        return timestep._replace(observation={**timestep.observation,
-                                              SHAPING_BONUS: np.float32(bonus)})
 
 
 def main(argv=None) -> int:
