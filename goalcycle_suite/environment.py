@@ -16,9 +16,17 @@ Resets, specs, hooks and observables are composer's own.
 steps and MuJoCo states, bit for bit, as `composer.Environment.step`. One difference
 is left: after a physics error (a MuJoCo warning, upon which MuJoCo also resets the
 state) composer stops at the failing substep and this step after the last one.
+
+The step reads and sets composer's private state (its hooks, substep count, time limit,
+reset flag, ...). Those reads live in one adapter, `ComposerStep`, written against
+dm_control's releases `COMPOSER_RELEASES`; another release makes it raise a clear error
+at construction rather than step differently.
 """
 
 from __future__ import annotations
+
+import functools
+from importlib import metadata
 
 import dm_env
 import mujoco
@@ -52,16 +60,113 @@ def _has_substep_hooks(task) -> bool:
     return False
 
 
+# The dm_control releases whose composer.Environment ComposerStep was written against
+# (setup.cfg's range): the private attributes below are those of their
+# `_CommonEnvironment` and `Environment`.
+COMPOSER_RELEASES = ("1.0.52", "1.0.53")
+
+
+@functools.lru_cache(maxsize=1)
+def _dm_control_release() -> str | None:
+    try:
+        return metadata.version("dm-control")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+class ComposerStep:
+    """Composer's private step contract, in one place: what `GoalCycleEnvironment`'s step
+    reads and sets of a `composer.Environment` beyond its public API (`physics`, `task`,
+    `random_state`). Besides these, the environment overrides composer's private
+    `_make_observation_updater` (to learn which observables its updater serves).
+
+    Built against the dm_control releases in COMPOSER_RELEASES: any other release (or an
+    environment that lacks one of the attributes) raises RuntimeError naming it, since
+    composer's private state may then mean something else.
+    """
+
+    # composer.Environment's private attributes this adapter reads (or sets: the flag).
+    ATTRIBUTES = ("_hooks", "_reset_next_step", "_n_sub_steps", "_time_limit",
+                  "_raise_exception_on_physics_error", "_strip_singleton_obs_buffer_dim",
+                  "_physics")
+
+    __slots__ = ("_env",)
+
+    @staticmethod
+    def check_release() -> None:
+        """Raises RuntimeError unless the installed dm_control is one of COMPOSER_RELEASES."""
+        release = _dm_control_release()
+        if release not in COMPOSER_RELEASES:
+            raise RuntimeError(
+                f"goalcycle_suite.environment.GoalCycleEnvironment reads composer's private "
+                f"step state as of dm_control {' and '.join(COMPOSER_RELEASES)}; the installed "
+                f"dm_control is {release or 'unknown'}. Install dm-control "
+                f"{COMPOSER_RELEASES[-1]} (setup.cfg), or check ComposerStep against the new "
+                "release and add it to COMPOSER_RELEASES")
+
+    def __init__(self, env: composer.Environment):
+        self.check_release()
+        missing = [name for name in self.ATTRIBUTES if not hasattr(env, name)]
+        if missing:
+            raise RuntimeError(f"dm_control's composer.Environment has no {', '.join(missing)}: "
+                               "ComposerStep does not fit this release")
+        self._env = env
+
+    @property
+    def hooks(self):
+        """The environment's hooks (`before_step`, `after_step`, ...)."""
+        return self._env._hooks
+
+    @property
+    def reset_next_step(self) -> bool:
+        """True when the next `step` must reset (composer's step does it)."""
+        return self._env._reset_next_step
+
+    def end_episode(self) -> None:
+        """Marks the episode ended: the next `step` resets."""
+        self._env._reset_next_step = True
+
+    @property
+    def n_sub_steps(self) -> int:
+        """Physics steps per control step, as of the last compile."""
+        return self._env._n_sub_steps
+
+    @property
+    def time_limit(self) -> float:
+        return self._env._time_limit
+
+    @property
+    def raise_on_physics_error(self) -> bool:
+        return self._env._raise_exception_on_physics_error
+
+    @property
+    def strips_buffer_dim(self) -> bool:
+        """True when observations with a buffer of 1 have no leading buffer dimension."""
+        return self._env._strip_singleton_obs_buffer_dim
+
+    @property
+    def physics(self):
+        """The environment's own `mjcf.Physics` (not the weak proxy `env.physics`)."""
+        return self._env._physics
+
+    def warnings_raise(self) -> bool:
+        """True when a MuJoCo warning is to raise PhysicsError (dm_control's Physics
+        turns it off inside `suppress_physics_errors`)."""
+        return getattr(self._env._physics, "_warnings_cause_exception", True)
+
+
 class GoalCycleEnvironment(composer.Environment):
 
     def __init__(self, task, *args, legacy_step: bool = False, **kwargs):
+        ComposerStep.check_release()
         self._plain_observables = None
         self._substep_extra_hooks = False
         super().__init__(task, *args, legacy_step=legacy_step, **kwargs)
+        self._composer = ComposerStep(self)
 
-    def _make_observation_updater(self):
+    def _make_observation_updater(self):  # composer's private hook (see ComposerStep)
         # The observables the updater serves: the task's as of this compile.
-        self._updater_observables = self._task.observables
+        self._updater_observables = self.task.observables
         return super()._make_observation_updater()
 
     def add_extra_hook(self, hook_name, hook_callable):
@@ -80,8 +185,9 @@ class GoalCycleEnvironment(composer.Environment):
         """[(name, bound callable, returns a new array)] of the enabled observables when
         this step can read them once per control step; None when composer's step must
         run."""
-        if (not self._strip_singleton_obs_buffer_dim or self._physics.legacy_step
-                or self._substep_extra_hooks or _has_substep_hooks(self._task)):
+        contract = self._composer
+        if (not contract.strips_buffer_dim or contract.physics.legacy_step
+                or self._substep_extra_hooks or _has_substep_hooks(self.task)):
             return None
         observables = self._updater_observables
         enabled = [(name, obs) for name, obs in observables.items() if obs.enabled]
@@ -91,34 +197,38 @@ class GoalCycleEnvironment(composer.Environment):
         self._observation_type = type(observables)
         # The updater copies every value; a task's own observable that returns a new
         # array at every call (and has no corruptor) needs no second copy.
-        task_observables = self._task.task_observables
-        fresh = {name for name in getattr(self._task, "fresh_observables", ())
+        task_observables = self.task.task_observables
+        fresh = {name for name in getattr(self.task, "fresh_observables", ())
                  if name in task_observables and observables.get(name) is task_observables[name]
                  and task_observables[name].corruptor is None}
-        # This episode's MuJoCo structures (a reset may recompile the physics).
-        self._mj_model, self._mj_data = self._physics.model.ptr, self._physics.data.ptr
+        # This episode's MuJoCo structures, hooks and settings (a reset may recompile
+        # the physics; the rest is fixed when the environment is built).
+        physics, proxy, random_state = contract.physics, self.physics, self.random_state
+        self._mj_model, self._mj_data = physics.model.ptr, physics.data.ptr
         self._warning_counts = self._mj_data.warning.number  # a view of the live counts
-        return [(name, obs.observation_callable(self._physics_proxy, self._random_state),
-                 name in fresh) for name, obs in enabled]
+        self._step_context = (proxy, random_state, contract.hooks, contract.n_sub_steps,
+                         contract.time_limit, contract.raise_on_physics_error)
+        return [(name, obs.observation_callable(proxy, random_state), name in fresh)
+                for name, obs in enabled]
 
     def _step_physics(self) -> None:
         """`Physics.step(n)` without its context manager: the same `mj_step`s, and the same
         PhysicsError when some MuJoCo warning's count rose (dm_control's check)."""
         counts = self._warning_counts
         before = counts.tolist()
-        mujoco.mj_step(self._mj_model, self._mj_data, self._n_sub_steps)
+        mujoco.mj_step(self._mj_model, self._mj_data, self._step_context[3])
         after = counts.tolist()
         if after != before:
             names = [name for name, b, a in zip(mujoco.mjtWarning.__members__, before, after)
                      if a > b]
             message = f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
-            if getattr(self._physics, "_warnings_cause_exception", True):
+            if self._composer.warnings_raise():
                 raise control.PhysicsError(message)
             logging.warning(message)
 
     def step(self, action):
         plain = self._plain_observables
-        if plain is None or self._reset_next_step:
+        if plain is None or self._composer.reset_next_step:
             return super().step(action)
         divergent = self._advance(action)
         obs = self._observation_type([(name, read() if fresh else np.array(read()))
@@ -132,7 +242,7 @@ class GoalCycleEnvironment(composer.Environment):
         a new mapping; returns (step_type, reward, discount), with reward 0.0 and discount
         1.0 for a FIRST step (dm_env's None). The same steps, bit for bit, as `step`."""
         plain = self._plain_observables
-        if plain is None or self._reset_next_step:
+        if plain is None or self._composer.reset_next_step:
             timestep = super().step(action)
             for name, value in timestep.observation.items():
                 out[name][...] = value
@@ -146,30 +256,29 @@ class GoalCycleEnvironment(composer.Environment):
 
     def _advance(self, action) -> bool:
         """The plain control step up to the observations; True when the physics diverged."""
-        physics = self._physics_proxy
+        physics, random_state, hooks, _, _, raise_on_error = self._step_context
         # Validation happens first: a bad action raises before anything has changed.
-        self._hooks.before_step(physics, action, self._random_state)
+        hooks.before_step(physics, action, random_state)
         try:
             self._step_physics()
             divergent = False
         except control.PhysicsError as error:
-            if self._raise_exception_on_physics_error:
+            if raise_on_error:
                 raise
             logging.warning(error)
             divergent = True
-        self._hooks.after_step(physics, self._random_state)
+        hooks.after_step(physics, random_state)
         return divergent
 
     def _outcome(self, divergent: bool) -> tuple[dm_env.StepType, float, float]:
         """The step type, reward and discount after `_advance` (and its observations)."""
         if divergent:
-            self._reset_next_step = True
+            self._composer.end_episode()
             return dm_env.StepType.LAST, 0.0, 0.0
-        physics = self._physics_proxy
-        reward = self._task.get_reward(physics)
-        discount = self._task.get_discount(physics)
-        if (self._task.should_terminate_episode(physics)
-                or self._mj_data.time >= self._time_limit):
-            self._reset_next_step = True
+        physics, time_limit, task = self._step_context[0], self._step_context[4], self.task
+        reward = task.get_reward(physics)
+        discount = task.get_discount(physics)
+        if task.should_terminate_episode(physics) or self._mj_data.time >= time_limit:
+            self._composer.end_episode()
             return dm_env.StepType.LAST, reward, discount
         return dm_env.StepType.MID, reward, discount

@@ -132,3 +132,12 @@ def test_step_matches_composers_step_at_the_time_limit():
     ours = _compare("five_goals", {"random": 4}, environment_kwargs={"time_limit": 1.0})
     # 1 s is 30 control steps: the time limit ends episodes before the task does.
     assert [t for t, (timestep, _) in enumerate(ours) if timestep.last()][0] <= 31
+
+
+def test_another_dm_control_release_is_refused_by_name(monkeypatch):
+    """The step reads composer's private state only through ComposerStep, which knows the
+    releases it was written against and names the installed one when it is not one."""
+    from goalcycle_suite import environment
+    monkeypatch.setattr(environment, "_dm_control_release", lambda: "9.9.9")
+    with pytest.raises(RuntimeError, match=r"dm_control 1\.0\.52 and 1\.0\.53.*is 9\.9\.9"):
+        _build("five_goals", {"random": 0})
