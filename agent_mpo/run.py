@@ -257,8 +257,7 @@ def expert_training_env(path: str):
     (the -E ablation) are left alone. The checkpoint is loaded once, here."""
     from agent_mpo import CheckpointActors
     from goalcycle_suite import suite
-    from goalcycle_suite.coplayers import ActorCoPlayer
-    from goalcycle_suite.tasks.goalcycle import default_coplayers
+    from goalcycle_suite.coplayers import ActorCoPlayer, default_coplayers
     actors = CheckpointActors(path, deterministic=True)
 
     def make_env(config: MPOConfig, assignment):

@@ -47,8 +47,7 @@ def expert_controllers(path: str, params) -> list:
     if not params.has_coplayers or params.coplayer != "bot":
         raise ValueError(f"expert={path!r}: an agent expert needs coplayer='bot' (its avatar), "
                          f"got coplayer={params.coplayer!r}")
-    from goalcycle_suite.coplayers import ActorCoPlayer
-    from goalcycle_suite.tasks.goalcycle import default_coplayers
+    from goalcycle_suite.coplayers import ActorCoPlayer, default_coplayers
     if path not in _EXPERTS:
         import agent_mpo
         _EXPERTS[path] = agent_mpo.expert_coplayer(path).make_actor

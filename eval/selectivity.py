@@ -39,7 +39,7 @@ import numpy as np
 
 from goalcycle_suite import suite
 from goalcycle_suite.metrics import cultural_transmission
-from goalcycle_suite.tasks.goalcycle import role_coplayer
+from goalcycle_suite.coplayers import role_coplayer
 
 from eval.common import PolicySpec, SectionResult, Settings
 from eval.episodes import EpisodeObserver, check_seed, run_episode

@@ -3,6 +3,11 @@
 After Melting Pot, a co-player is a policy, not part of the task: the task asks each
 controller for an action every step and applies it through the same action interface
 and physics as the focal player's. Controllers see the task's privileged `Snapshot`.
+
+Construction lives here too: `default_coplayers(params)` builds the co-players a
+`TaskParams` asks for (the task's default), `role_coplayer` the bot of one of its roles.
+The bots they build (goalcycle_suite.bots) build on `CoPlayer` from this module, so
+those two import them when called.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import math
 import dm_env
 import numpy as np
 
+from goalcycle_suite.params import COPLAYER_ROLES, TaskParams
 from goalcycle_suite.snapshot import Snapshot
 
 
@@ -41,6 +47,43 @@ class CoPlayer(abc.ABC):
     def pose(self, snapshot: Snapshot, player: int) -> tuple[np.ndarray, float]:
         """Kinematic co-players: the avatar's (position (3,), yaw) at `snapshot.step`."""
         raise TypeError(f"{type(self).__name__} is not kinematic")
+
+
+def role_coplayer(role: str, params: TaskParams, direction: int | None = None) -> CoPlayer:
+    """The bot (an `ExpertBot`) that plays one of TaskParams' co-player roles
+    (params.COPLAYER_ROLES); `direction` fixes its rewarding order (0: sigma, 1: sigma^-1;
+    None: drawn)."""
+    from goalcycle_suite.bots.expert import ExpertBot
+    if role == "expert":
+        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction)
+    if role == "wrong":
+        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction,
+                         incorrect_from_step=0)
+    if role == "noisy":
+        return ExpertBot(speed=params.bot_speed, noise=params.distractor_noise,
+                         direction=direction)
+    if role == "random":
+        return ExpertBot(speed=params.bot_speed, noise=1.0, direction=direction)
+    raise ValueError(f"role={role!r} is not one of {COPLAYER_ROLES}")
+
+
+def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
+    """The co-players `params` asks for, players 1.. in order (the task's default): none,
+    the replayed player of a "replay" task (of `trajectory`, a `recording.Trajectory`;
+    None: `bots.replay.load_replay(params)` reads it), the bots of `coplayer_roles`, or
+    `num_coplayers` expert bots."""
+    if not params.has_coplayers:
+        return []
+    if params.coplayer == "replay":
+        from goalcycle_suite.bots.replay import ReplayCoPlayer, load_replay
+        if trajectory is None:
+            trajectory = load_replay(params)
+        return [ReplayCoPlayer(trajectory, player=params.replay_player)]
+    if params.coplayer_roles is not None:
+        return [role_coplayer(role, params) for role in params.coplayer_roles]
+    from goalcycle_suite.bots.expert import ExpertBot
+    return [ExpertBot(speed=params.bot_speed, noise=params.bot_noise)
+            for _ in range(params.num_coplayers)]
 
 
 def steer_towards(position: np.ndarray, yaw: float, target: np.ndarray,

@@ -8,7 +8,7 @@ from goalcycle_suite import suite
 from goalcycle_suite.bots.baselines import Follower
 from goalcycle_suite.coplayers import PrivilegedActor
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks.goalcycle import default_coplayers
+from goalcycle_suite.coplayers import default_coplayers
 
 from eval import selectivity
 from eval.common import PolicySpec, Settings

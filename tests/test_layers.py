@@ -1,10 +1,13 @@
 """The layers import downward only, read from the source (imports inside functions too).
 
-  eval  ->  agent_mpo  ->  goalcycle_suite  (tasks -> arenas, bots -> rules)
+  eval  ->  agent_mpo  ->  goalcycle_suite  (tasks -> arenas, bots -> rules;
+                                               bots.replay -> recording)
 
 goalcycle_suite never imports agent_mpo or eval; agent_mpo never imports eval; the pure
 rules (goalcycle_suite.rules) import neither MuJoCo nor anything of the suite above them,
-and arenas and bots do not import the task.
+and arenas and bots do not import the task. The task does not import recording/ (the
+replay co-player, goalcycle_suite.bots.replay, reads recordings), and recording/ imports
+neither the task nor the bots (it reads any environment's task through its API).
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ def offending(folder: str, forbidden: tuple[str, ...]) -> list[str]:
                                "goalcycle_suite.viewing")),
     ("goalcycle_suite/arenas", ("goalcycle_suite.tasks",)),
     ("goalcycle_suite/bots", ("goalcycle_suite.tasks",)),
+    ("goalcycle_suite/tasks", ("goalcycle_suite.recording",)),
+    ("goalcycle_suite/recording", ("goalcycle_suite.tasks", "goalcycle_suite.bots")),
 ])
 def test_no_module_imports_a_layer_above_it(folder, forbidden):
     assert offending(folder, forbidden) == []

@@ -10,14 +10,49 @@ The task does not simulate a kinematic co-player: each step it puts the avatar a
 recording has ended), zeroes its velocity and lets it collide with nothing. It enters
 goals and scores by the task's rules like any player, so in the recorded world its
 score follows the recorded player's. `task_kwargs={"coplayer": "replay",
-"replay_path": path}` builds the recorded world and this co-player from a file.
+"replay_path": path}` builds the recorded world and this co-player from a file:
+`load_replay(params)` reads and checks that file.
 """
 
 from __future__ import annotations
 
+import functools
+import os
+
 import numpy as np
 
 from goalcycle_suite.coplayers import CoPlayer
+from goalcycle_suite.params import TaskParams
+
+
+@functools.lru_cache(maxsize=16)
+def _read_replay(path: str, mtime_ns: int, size: int):
+    # Keyed on the file's identity, so a rewritten recording is read again. Trajectories
+    # hold read-only arrays, so one copy can serve every episode that replays it.
+    from goalcycle_suite.recording import read_trajectory
+    return read_trajectory(path)
+
+
+def load_replay(params: TaskParams):
+    """The recording a "replay" task plays back (`params.replay_path`), checked against
+    the task's world and game and its `replay_player`."""
+    path = os.path.realpath(params.replay_path)
+    try:
+        stat = os.stat(path)
+    except OSError as error:
+        raise ValueError(f"replay_path={params.replay_path!r}: cannot read it ({error})") from error
+    trajectory = _read_replay(path, stat.st_mtime_ns, stat.st_size)
+    mismatched = [f"{name}: task {getattr(params, name)!r}, recording {getattr(trajectory.params, name)!r}"
+                  for name in TaskParams.WORLD_AND_GAME_FIELDS
+                  if getattr(params, name) != getattr(trajectory.params, name)]
+    if mismatched:
+        raise ValueError(f"recording {params.replay_path} was made in another world or game: "
+                         + "; ".join(mismatched))
+    players = trajectory.positions.shape[1]
+    if not 0 <= params.replay_player < players:
+        raise ValueError(f"replay_player={params.replay_player} is outside the recording's "
+                         f"players [0, {players - 1}]")
+    return trajectory
 
 
 class ReplayCoPlayer(CoPlayer):

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import functools
 import math
-import os
 
 from typing import Sequence
 
@@ -18,10 +16,10 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import CLASS_AVATAR, CLASS_NONE, GoalCycleArena
 from goalcycle_suite.arenas.layout import WorldLayout, relocate_goals, sample_layout
 from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA, Avatar
-from goalcycle_suite.bots.expert import ExpertBot
-from goalcycle_suite.coplayers import CoPlayer
+from goalcycle_suite.bots.replay import load_replay
+from goalcycle_suite.coplayers import CoPlayer, default_coplayers
 from goalcycle_suite.lidar import NUM_RAYS, Lidar
-from goalcycle_suite.params import COPLAYER_ROLES, TaskParams
+from goalcycle_suite.params import TaskParams
 from goalcycle_suite.snapshot import Snapshot, make_player_snapshot, make_snapshot, read_only
 from goalcycle_suite.rules import dropout, game, geometry
 
@@ -47,63 +45,6 @@ def validate_action(action) -> np.ndarray:
         bad = [f"action[{i}] ({ACTION_NAMES[i]})={array[i]}" for i in np.flatnonzero(~finite)]
         raise ValueError(f"non-finite action entries: {', '.join(bad)}; expected values in [-1, 1]")
     return clipped
-
-
-def role_coplayer(role: str, params: TaskParams, direction: int | None = None) -> ExpertBot:
-    """The bot that plays one of TaskParams' co-player roles (params.COPLAYER_ROLES);
-    `direction` fixes its rewarding order (0: sigma, 1: sigma^-1; None: drawn)."""
-    if role == "expert":
-        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction)
-    if role == "wrong":
-        return ExpertBot(speed=params.bot_speed, noise=params.bot_noise, direction=direction,
-                         incorrect_from_step=0)
-    if role == "noisy":
-        return ExpertBot(speed=params.bot_speed, noise=params.distractor_noise,
-                         direction=direction)
-    if role == "random":
-        return ExpertBot(speed=params.bot_speed, noise=1.0, direction=direction)
-    raise ValueError(f"role={role!r} is not one of {COPLAYER_ROLES}")
-
-
-def default_coplayers(params: TaskParams, trajectory=None) -> list[CoPlayer]:
-    if not params.has_coplayers:
-        return []
-    if params.coplayer == "replay":
-        from goalcycle_suite.bots.replay import ReplayCoPlayer
-        return [ReplayCoPlayer(trajectory, player=params.replay_player)]
-    if params.coplayer_roles is not None:
-        return [role_coplayer(role, params) for role in params.coplayer_roles]
-    return [ExpertBot(speed=params.bot_speed, noise=params.bot_noise)
-            for _ in range(params.num_coplayers)]
-
-
-@functools.lru_cache(maxsize=16)
-def _read_replay(path: str, mtime_ns: int, size: int):
-    # Keyed on the file's identity, so a rewritten recording is read again. Trajectories
-    # hold read-only arrays, so one copy can serve every episode that replays it.
-    from goalcycle_suite.recording import read_trajectory
-    return read_trajectory(path)
-
-
-def load_replay(params: TaskParams):
-    """The recording a "replay" task plays back, checked against the task's world and game."""
-    path = os.path.realpath(params.replay_path)
-    try:
-        stat = os.stat(path)
-    except OSError as error:
-        raise ValueError(f"replay_path={params.replay_path!r}: cannot read it ({error})") from error
-    trajectory = _read_replay(path, stat.st_mtime_ns, stat.st_size)
-    mismatched = [f"{name}: task {getattr(params, name)!r}, recording {getattr(trajectory.params, name)!r}"
-                  for name in TaskParams.WORLD_AND_GAME_FIELDS
-                  if getattr(params, name) != getattr(trajectory.params, name)]
-    if mismatched:
-        raise ValueError(f"recording {params.replay_path} was made in another world or game: "
-                         + "; ".join(mismatched))
-    players = trajectory.positions.shape[1]
-    if not 0 <= params.replay_player < players:
-        raise ValueError(f"replay_player={params.replay_player} is outside the recording's "
-                         f"players [0, {players - 1}]")
-    return trajectory
 
 
 class GoalCycleTask(composer.Task):
