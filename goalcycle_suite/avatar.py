@@ -19,25 +19,140 @@ see the sphere. A player's own rays skip it with the rest of its body (mj_multiR
 bodyexclude). It shrinks with the sphere when the avatar crouches, and a hidden
 (dropped-out) avatar's silhouette is hidden with it. Its colour is translucent, not
 transparent: mj_multiRay skips geoms whose alpha is 0.
+
+As dm_control's walkers do, the avatar owns its observables (`AvatarObservables`: its
+LIDAR and AVATAR sensors) and its action (`action_spec`, `validate_action`,
+`apply_action`); the task composes the focal avatar's into the environment's
+observation and applies every player's action.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import weakref
+from typing import Sequence
 
 import mujoco
 import numba
 import numpy as np
 from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+from dm_env import specs
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import (
     AVATAR_BITS, GROUP_HIDDEN, GROUP_SENSED, GROUP_SILHOUETTE, GROUP_UNSENSED,
     SILHOUETTE_BITS, WORLD_BITS)
+from goalcycle_suite.lidar import NUM_RAYS
+from goalcycle_suite.rules import geometry
 
 FOCAL_RGBA = (0.15, 0.35, 0.95, 1.0)    # the paper's blue agent
 COPLAYER_RGBA = (0.90, 0.15, 0.15, 1.0)  # and its red expert
+
+ACTION_NAMES = dims.ACTION_NAMES  # the action's dimensions, in order
+LIDAR_SHAPE = (dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS)  # one LIDAR reading
+
+
+def player_rgba(player: int) -> tuple[float, float, float, float]:
+    """The colour of player `player`'s avatar: the focal player's (0) blue, the others' red."""
+    return FOCAL_RGBA if player == 0 else COPLAYER_RGBA
+
+
+def action_spec() -> specs.BoundedArray:
+    """An avatar's action: (5,) float64 in [-1, 1], its dimensions ACTION_NAMES."""
+    return specs.BoundedArray(shape=(5,), dtype=np.float64, minimum=-1.0, maximum=1.0,
+                              name="\t".join(ACTION_NAMES))
+
+
+def validate_action(action) -> np.ndarray:
+    """A (5,) float array; non-finite entries raise ValueError, out-of-range ones are clipped."""
+    array = np.asarray(action, dtype=np.float64)
+    if array.shape != (5,):
+        raise ValueError(f"action has shape {array.shape}; expected (5,) in [-1, 1]")
+    clipped = np.empty(5)
+    if not geometry.clip_action(array, clipped):
+        finite = np.isfinite(array)
+        bad = [f"action[{i}] ({ACTION_NAMES[i]})={array[i]}" for i in np.flatnonzero(~finite)]
+        raise ValueError(f"non-finite action entries: {', '.join(bad)}; expected values in [-1, 1]")
+    return clipped
+
+
+class AvatarObservables(composer.Observables):
+    """An avatar's sensors, as dm_control's `WalkerObservables` are a walker's.
+
+    `lidar`: (14, 14, 9) float32, the LIDAR from the avatar's own viewpoint (its own body
+    excluded); `avatar`: (3,) float32, the AVATAR sensor, the nearest other visible
+    player's offset in the avatar's frame (x forward, y left, z up; zeros when no other
+    player is visible); `avatar_visible`: () float32, whether one is. A hidden
+    (dropped-out) avatar still senses the others.
+
+    `read_lidar` is the one LIDAR reader (the task's "lidar" observation and
+    `GoalCycleTask.cast_lidar` call it), `read_avatar` the AVATAR sensor. Both need the
+    compiled world: its LIDAR caster, shared by every player, and the players the AVATAR
+    sensor looks for, which the task hands over with `connect` after each compile.
+    Like an entity's, these observables are disabled until enabled, and named after the
+    avatar ("focal/lidar", "coplayer_0/avatar", ...); the environment's observation
+    gives the focal avatar's under the task's names ("lidar", "avatar", ...).
+    """
+
+    def __init__(self, entity):
+        super().__init__(entity)
+        self._caster = None
+
+    def connect(self, caster, players: Sequence["Avatar"]) -> None:
+        """After each compile, once every avatar is bound: the world's LIDAR caster
+        (`lidar.Lidar`) and every player's avatar, this one among them."""
+        me = next(i for i, avatar in enumerate(players) if avatar.observables is self)
+        handles = players[me].handles
+        self._caster = caster
+        self._xyz = handles.qpos[:3]
+        self._yaw = handles.qpos_adr[3]
+        self._body = handles.body_id
+        # Proxies, as composer's Observables hold their entity: no reference cycle.
+        self._players = tuple(weakref.proxy(avatar) for avatar in players)
+        self._me = me
+        self._players_xyz = np.stack([avatar.handles.qpos[:3] for avatar in players])
+
+    def read_lidar(self, physics, out: np.ndarray | None = None) -> np.ndarray:
+        """The (14, 14, 9) float32 LIDAR reading in the current state.
+
+        out: a C-contiguous float32 array of that shape to write into (returned).
+        """
+        if out is None:
+            out = np.empty(LIDAR_SHAPE, dtype=np.float32)  # every entry is written
+        elif out.shape != LIDAR_SHAPE or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out has shape {out.shape} and dtype {out.dtype}; expected a "
+                             f"C-contiguous float32 array of shape {LIDAR_SHAPE}")
+        data = physics.data.ptr
+        qpos = data.qpos
+        self._caster.cast(physics.model.ptr, data, qpos[self._xyz], qpos[self._yaw], self._body,
+                          out.reshape(NUM_RAYS, dims.LIDAR_CHANNELS))
+        return out
+
+    def read_avatar(self, physics) -> tuple[np.ndarray, bool]:
+        """The AVATAR sensor in the current state: the offset (3,) float32 and whether
+        another player is visible."""
+        me = self._me
+        rows = [me] + [i for i, avatar in enumerate(self._players)
+                       if i != me and avatar.state.visible]
+        out = np.zeros(3, dtype=np.float32)
+        if len(rows) > 1:
+            geometry.nearest_egocentric_in(physics.data.ptr.qpos, self._players_xyz[rows],
+                                           self._yaw, out)
+        return out, len(rows) > 1
+
+    @composer.observable
+    def lidar(self):
+        return observable.Generic(self.read_lidar)
+
+    @composer.observable
+    def avatar(self):
+        return observable.Generic(lambda physics: self.read_avatar(physics)[0])
+
+    @composer.observable
+    def avatar_visible(self):
+        return observable.Generic(lambda physics: np.float32(self.read_avatar(physics)[1]))
 
 
 class Avatar(composer.Entity):
@@ -45,11 +160,21 @@ class Avatar(composer.Entity):
 
     The entity owns its model handles (`handles`: indices into the compiled model, looked
     up by `bind` after each compile), its per-episode `state` (an `AvatarState`: crouch,
-    look angle, visibility) and the way actions move it (`apply_action`). The task that
-    holds it calls `bind` from its `after_compile`, `reset` at every episode start and
-    `apply_action` at every step; tools pose it with `place`, `set_visible` and
-    `set_radius`. An avatar is bound to one compiled physics at a time (its task's).
+    look angle, visibility), its sensors (`observables`, an `AvatarObservables`), its
+    `action_spec` and the way actions move it (`apply_action`). The task that holds it
+    calls `bind` and `observables.connect` from its `after_compile`, `reset` at every
+    episode start and `apply_action` at every step; tools pose it with `place`,
+    `set_visible` and `set_radius`. An avatar is bound to one compiled physics at a time
+    (its task's).
     """
+
+    def _build_observables(self) -> AvatarObservables:
+        return AvatarObservables(self)
+
+    @property
+    def action_spec(self) -> specs.BoundedArray:
+        """The avatar's action (see the module's `action_spec`)."""
+        return action_spec()
 
     def _build(self, name: str, rgba=FOCAL_RGBA, silhouette: bool = True):
         self._handles: AvatarHandles | None = None
@@ -145,7 +270,7 @@ class Avatar(composer.Entity):
 
     def apply_action(self, physics, action: np.ndarray, random_state=None) -> None:
         """Turns one clipped action in [-1, 1]^5 into actuator targets and posture changes
-        (the task validates and clips it: `goalcycle_suite.tasks.goalcycle.validate_action`).
+        (the task validates and clips it with `validate_action`).
         `random_state` is unused (the signature of dm_control's walkers)."""
         apply_action(physics.model.ptr, physics.data.ptr, self._handles, self.state, action)
 

@@ -21,7 +21,7 @@ MAX_LOOK_RATE = 1.5707963267948966  # rad/s at full look action
 MAX_PITCH = 1.0471975511965976      # rad, look up/down limit (60 degrees)
 JUMP_SPEED = 5.5           # m/s upward on a jump: the sphere's centre rises ~1.5 m
 ACTION_THRESHOLD = 0.5     # |action[4]| above this jumps (+) or crouches (-)
-# The action's five dimensions, in order (goalcycle_suite.tasks.goalcycle.ACTION_NAMES;
+# The action's five dimensions, in order (goalcycle_suite.avatar.ACTION_NAMES;
 # here, without MuJoCo, for the agent's learner diagnostics too).
 ACTION_NAMES = ("forward", "strafe_left", "turn_left", "look_up", "jump")
 

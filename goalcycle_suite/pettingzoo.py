@@ -44,7 +44,7 @@ Seeds. `parallel_env(seed=s)` and `reset(seed=s)` seed the environment's random 
   spawn points, dropout flips, bots' choices), whatever was played before.
 
 Actions: one (5,) float array in [-1, 1] per live agent every step (the entries are
-`goalcycle_suite.tasks.goalcycle.ACTION_NAMES`); out-of-range entries are clipped,
+`goalcycle_suite.avatar.ACTION_NAMES`); out-of-range entries are clipped,
 non-finite ones raise ValueError before any action is applied.
 """
 
@@ -59,11 +59,11 @@ from pettingzoo import ParallelEnv
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
+from goalcycle_suite.avatar import validate_action
 from goalcycle_suite.bots.expert import ExpertBot
 from goalcycle_suite.coplayers import CoPlayer
 from goalcycle_suite.params import TaskParams
-from goalcycle_suite.tasks.goalcycle import (AGENT_OBSERVATIONS, PRIVILEGED_OBSERVATIONS,
-                                             validate_action)
+from goalcycle_suite.tasks.goalcycle import AGENT_OBSERVATIONS, PRIVILEGED_OBSERVATIONS
 
 __all__ = ["GoalCycleParallelEnv", "parallel_env", "agent_name"]
 

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from goalcycle_suite import suite
 from goalcycle_suite.recording import Belief, RecordingEnvironment, read_trajectory, schemas
-from goalcycle_suite.tasks.goalcycle import ACTION_NAMES
+from goalcycle_suite.avatar import ACTION_NAMES
 from goalcycle_suite.recording.belief import ACTION_SIZE
 from checkpoints import random_smoke_checkpoint
 

@@ -24,7 +24,7 @@ from goalcycle_suite.bots import planner
 from goalcycle_suite.snapshot import (PlayerSnapshot, Snapshot, make_player_snapshot,
                                       make_snapshot)
 from goalcycle_suite.rules import geometry
-from goalcycle_suite.tasks.goalcycle import validate_action
+from goalcycle_suite.avatar import validate_action
 
 
 # ---- planner ----------------------------------------------------------------------------

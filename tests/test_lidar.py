@@ -353,7 +353,7 @@ def test_terrain_hits_match_mj_ray_over_bumpy_terrain(amplitude, frequency):
         yaw0 = rng.uniform(-np.pi, np.pi)
         q["focal/x"], q["focal/y"], q["focal/z"], q["focal/yaw"] = (*origin, yaw0)
         mujoco.mj_kinematics(model, data)
-        reading = env.task.lidar(physics).reshape(-1, 9)
+        reading = env.task.cast_lidar(physics).reshape(-1, 9)
         c, s = np.cos(yaw0), np.sin(yaw0)
         world = np.column_stack([c * local[:, 0] - s * local[:, 1],
                                  s * local[:, 0] + c * local[:, 1], local[:, 2]])
@@ -409,7 +409,7 @@ def test_terrain_hits_match_mj_ray_along_grid_lines_and_through_vertices():
             origin = np.array([x, y, float(terrain.height_at(x, y)) + 0.7])
             q["focal/x"], q["focal/y"], q["focal/z"], q["focal/yaw"] = (*origin, yaw0)
             mujoco.mj_kinematics(model, data)
-            reading = env.task.lidar(physics).reshape(-1, 9)
+            reading = env.task.cast_lidar(physics).reshape(-1, 9)
             c, s = np.cos(yaw0), np.sin(yaw0)
             world = np.column_stack([c * local[:, 0] - s * local[:, 1],
                                      s * local[:, 0] + c * local[:, 1], local[:, 2]])
@@ -472,5 +472,5 @@ def test_each_step_observes_the_state_after_that_step():
     stage_pair(env, (3.0, 0.0, 0.0))
     for t in range(6):
         ts = env.step(np.array([1.0, 0, 0, 0, 1.0 if t == 0 else 0.0]))
-        np.testing.assert_array_equal(ts.observation["lidar"], env.task.lidar(env.physics),
+        np.testing.assert_array_equal(ts.observation["lidar"], env.task.cast_lidar(env.physics),
                                       err_msg=f"stale LIDAR at step {t + 1}")

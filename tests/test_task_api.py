@@ -121,3 +121,28 @@ def test_bad_player_and_out_arguments_raise_valueerror_naming_them():
         env.task.avatar_sensor(env.physics, -1)
     with pytest.raises(ValueError, match="out has shape"):
         env.task.cast_lidar(env.physics, 0, out=np.empty((14, 14, 9)))
+
+
+def test_the_avatars_own_their_observables_and_action_spec():
+    """As dm_control's walkers do: each avatar's observables (disabled, named after it)
+    read its own sensors, the focal avatar's are the observation under the task's names,
+    and the environment's action spec is the avatar's."""
+    from goalcycle_suite.avatar import AvatarObservables
+    from goalcycle_suite.environment import GoalCycleEnvironment
+    params = suite.task_params("five_goals", num_coplayers=2, episode_length=300)
+    task = GoalCycleTask(params)
+    coplayer = task.avatars[1].observables
+    assert isinstance(coplayer, AvatarObservables)
+    coplayer.lidar.enabled = coplayer.avatar.enabled = True
+    env = GoalCycleEnvironment(task, random_state=0, strip_singleton_obs_buffer_dim=True)
+    assert env.action_spec() == task.avatars[0].action_spec
+    names = [name for name, obs in task.observables.items() if obs.enabled]
+    assert names == ["lidar", "avatar", "avatar_visible", "prev_reward",
+                     "coplayer_0/avatar", "coplayer_0/lidar"]
+    assert {"focal/lidar", "coplayer_1/avatar"} <= set(task.observables)
+    for timestep in _play(env, 30):
+        physics, obs = env.physics, timestep.observation
+        np.testing.assert_array_equal(obs["coplayer_0/lidar"], task.cast_lidar(physics, 1))
+        np.testing.assert_array_equal(obs["coplayer_0/avatar"], task.avatar_sensor(physics, 1)[0])
+        np.testing.assert_array_equal(task.avatars[0].observables.read_lidar(physics),
+                                      obs["lidar"])

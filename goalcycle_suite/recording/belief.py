@@ -15,7 +15,7 @@ from typing import Mapping
 
 import numpy as np
 
-ACTION_SIZE = 5  # the focal action (goalcycle_suite.tasks.goalcycle.ACTION_NAMES)
+ACTION_SIZE = 5  # the focal action (goalcycle_suite.avatar.ACTION_NAMES)
 _NAME_CHARACTERS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_")
 
 

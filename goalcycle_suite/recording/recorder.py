@@ -551,6 +551,6 @@ class RecordingEnvironment(EnvironmentWrapper):
         observation = timestep.observation
         lidar = observation.get("lidar") if isinstance(observation, dict) else None
         if lidar is None:
-            lidar = task.lidar(physics)
+            lidar = task.cast_lidar(physics)
         reward = 0.0 if timestep.reward is None else timestep.reward
         file.write_step(task.snapshot(physics), lidar, action, reward)

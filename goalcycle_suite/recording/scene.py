@@ -19,7 +19,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import (
     BARRIER_RGBA, LOG_RGBA, PILLAR_RGBA, RAISED_LOG_RGBA, TERRAIN_RGBA)
-from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA
+from goalcycle_suite.avatar import player_rgba
 from goalcycle_suite.lidar import local_ray_directions
 from goalcycle_suite.recording.schemas import (
     BELIEF_ENTITY, BELIEF_RGBA, LIDAR_CLASS_RGBA, WORLD_FRAME)
@@ -276,7 +276,7 @@ def _avatar_entity_body(player: int, label: str, visible: bool, crouched: bool) 
     score text in the player's own frame (frame-locked, so /tf moves them)."""
     entity = SceneEntity(frame_id=player_frame(player), id=player_frame(player),
                          frame_locked=True)
-    rgba = FOCAL_RGBA if player == 0 else COPLAYER_RGBA
+    rgba = player_rgba(player)
     alpha = 1.0 if visible else HIDDEN_ALPHA
     arrow = entity.arrows.add(shaft_length=0.6, shaft_diameter=0.08, head_length=0.3,
                               head_diameter=0.2)

@@ -15,36 +15,22 @@ from dm_env import specs
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.arenas.goalcycle_arena import CLASS_AVATAR, CLASS_NONE, GoalCycleArena
 from goalcycle_suite.arenas.layout import WorldLayout, relocate_goals, sample_layout
-from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA, Avatar
+from goalcycle_suite.avatar import Avatar, player_rgba, validate_action
 from goalcycle_suite.bots.replay import load_replay
 from goalcycle_suite.coplayers import CoPlayer, default_coplayers
-from goalcycle_suite.lidar import NUM_RAYS, Lidar
+from goalcycle_suite.lidar import Lidar
 from goalcycle_suite.params import TaskParams
 from goalcycle_suite.snapshot import Snapshot, make_player_snapshot, make_snapshot, read_only
 from goalcycle_suite.rules import dropout, game, geometry
 
 _TAU = 2 * np.pi
 
-ACTION_NAMES = dims.ACTION_NAMES  # the action's dimensions, in order
 # What a policy observes (the MEDAL network's only inputs) and what only the environment
 # knows: the AVATAR reading and its visibility flag are PRIVILEGED (the paper's training
 # target for the attention loss, never an input). The Gymnasium and PettingZoo interfaces
 # give AGENT_OBSERVATIONS unless asked for the privileged ones too.
 AGENT_OBSERVATIONS = ("lidar", "prev_reward")
 PRIVILEGED_OBSERVATIONS = ("avatar", "avatar_visible")
-
-
-def validate_action(action) -> np.ndarray:
-    """A (5,) float array; non-finite entries raise ValueError, out-of-range ones are clipped."""
-    array = np.asarray(action, dtype=np.float64)
-    if array.shape != (5,):
-        raise ValueError(f"action has shape {array.shape}; expected (5,) in [-1, 1]")
-    clipped = np.empty(5)
-    if not geometry.clip_action(array, clipped):
-        finite = np.isfinite(array)
-        bad = [f"action[{i}] ({ACTION_NAMES[i]})={array[i]}" for i in np.flatnonzero(~finite)]
-        raise ValueError(f"non-finite action entries: {', '.join(bad)}; expected values in [-1, 1]")
-    return clipped
 
 
 class GoalCycleTask(composer.Task):
@@ -54,8 +40,10 @@ class GoalCycleTask(composer.Task):
     rules independently; `snapshot` exposes every player's score, `player_rewards` every
     player's reward of the last step.
 
-    The players' bodies are `avatars` (entities that own their model handles, state and
-    action); tools read each player's sensors through `cast_lidar` and `avatar_sensor`.
+    The players' bodies are `avatars` (entities that own their model handles, state,
+    sensors and action, as dm_control's walkers do); the observation is the focal
+    avatar's sensors (`Avatar.observables`) and the reward of the last step. Tools read
+    each player's sensors through `cast_lidar` and `avatar_sensor`.
     """
 
     def __init__(self, params: TaskParams, coplayers: Sequence[CoPlayer] | None = None):
@@ -64,8 +52,9 @@ class GoalCycleTask(composer.Task):
         self._coplayers = list(default_coplayers(params, trajectory) if coplayers is None
                                else coplayers)
         self._arena = GoalCycleArena(params)
-        self._avatars = (Avatar(name="focal", rgba=FOCAL_RGBA),) + tuple(
-            Avatar(name=f"coplayer_{i}", rgba=COPLAYER_RGBA) for i in range(len(self._coplayers)))
+        self._avatars = tuple(
+            Avatar(name="focal" if i == 0 else f"coplayer_{i - 1}", rgba=player_rgba(i))
+            for i in range(1 + len(self._coplayers)))
         for avatar in self._avatars:
             self._arena.attach(avatar)
         self.set_timesteps(control_timestep=dims.CONTROL_TIMESTEP,
@@ -81,10 +70,14 @@ class GoalCycleTask(composer.Task):
             self._fixed_seed = tuple(int(x) for x in trajectory.episode_seed)
             self._fixed_layout = sample_layout(
                 params, np.random.default_rng(list(self._fixed_seed)), self.num_players)
+        # The focal avatar's sensors under the observation's names (its own observables,
+        # "focal/lidar", ..., stay disabled), and the reward of the last step.
         self._task_observables = {
             # LIDAR is the agent's input.
-            "lidar": observable.Generic(self._observe_lidar),
-            # The AVATAR sensor: privileged loss targets, never network inputs.
+            "lidar": observable.Generic(self._avatars[0].observables.read_lidar),
+            # The AVATAR sensor, read once per step (`_update_avatar_sensor` at a reset,
+            # then in one call with the goal entries in `after_step`): privileged loss
+            # targets, never network inputs.
             "avatar": observable.Generic(self._observe_avatar),
             "avatar_visible": observable.Generic(self._observe_avatar_visible),
             "prev_reward": observable.Generic(self._observe_prev_reward),
@@ -146,8 +139,7 @@ class GoalCycleTask(composer.Task):
         return self._player_rewards
 
     def action_spec(self, physics):
-        return specs.BoundedArray(shape=(5,), dtype=np.float64, minimum=-1.0, maximum=1.0,
-                                  name="\t".join(ACTION_NAMES))
+        return self._avatars[0].action_spec
 
     def get_reward_spec(self):
         return specs.Array(shape=(), dtype=np.float64, name="reward")
@@ -167,12 +159,12 @@ class GoalCycleTask(composer.Task):
         terrain_id = physics.bind(self._arena.terrain).element_id
         hfield_id = None if self._params.flat else int(model.geom_dataid[terrain_id])
         self._lidar = Lidar(model, geom_class, terrain_id, hfield_id)
+        for avatar in self._avatars:
+            avatar.observables.connect(self._lidar, self._avatars)
         self._goal_geom_ids = self._arena.goal_geom_ids(physics)
         # Per-player qpos addresses of (x, y, z) and yaw, for vectorised reads.
         self._xyz_adr = np.stack([h.qpos[:3] for h in handles])
         self._yaw_adr = np.array([h.qpos[3] for h in handles])
-        self._focal_yaw = int(self._yaw_adr[0])
-        self._focal_body = handles[0].body_id
         self._kinematic: list[int] = []
         self._avatar_obs = np.zeros(3, dtype=np.float32)
         self._avatar_seen = False
@@ -205,7 +197,7 @@ class GoalCycleTask(composer.Task):
             self.episode_seed = self._fixed_seed
         layout = self._fixed_layout or sample_layout(self._params, rng, self.num_players)
         self._layout = layout
-        model, data = physics.model.ptr, physics.data.ptr
+        model = physics.model.ptr
         self._arena.apply_layout(physics, layout)
         self._lidar.refresh_terrain(model)
         self._lidar.geom_rgb[self._goal_geom_ids] = layout.goal_colors
@@ -218,14 +210,9 @@ class GoalCycleTask(composer.Task):
         self._step_count = 0
         self._focal_reward = 0.0
         self._player_rewards = self._no_rewards
-        self._goal_xyz = layout.goal_positions
         self._goal_r2 = layout.goal_radius ** 2
-        self._goal_positions_ro = read_only(layout.goal_positions)
         self._goal_colors_ro = read_only(layout.goal_colors)
-        # The snapshot's fields that hold for the whole episode, in the record's order.
-        self._episode_record = (self._goal_positions_ro, self._goal_colors_ro,
-                                layout.goal_radius, layout.orders, layout.crossings,
-                                self._params.world_size)
+        self._use_goals(layout)
         self._dropout = dropout.make_schedule(self._params, rng)
         # Goal relocation (opt-in): its own stream, drawn after every other, so that the
         # episode up to the move is the one without relocation.
@@ -234,7 +221,7 @@ class GoalCycleTask(composer.Task):
             self._relocation_rng = np.random.default_rng(rng.integers(2**63))
         coplayer_visible = self._dropout.initial_visible()
         self._set_coplayers_visible(physics, coplayer_visible)
-        self._update_avatar_sensor(data)
+        self._update_avatar_sensor(physics)
         snapshot = self.snapshot(physics)
         for i, controller in enumerate(self._coplayers, start=1):
             controller.attach(self, physics, i)
@@ -323,15 +310,21 @@ class GoalCycleTask(composer.Task):
         self._layout = layout
         model = physics.model
         model.geom_pos[self._goal_geom_ids] = layout.goal_positions
+        self._use_goals(layout)
+        d2 = np.square(qpos[self._xyz_adr][:, None, :] - layout.goal_positions[None]).sum(-1)
+        within = d2 < self._goal_r2
+        self._inside = np.where(within.any(axis=1), within.argmax(axis=1), -1)
+        self._state_version += 1
+
+    def _use_goals(self, layout: WorldLayout) -> None:
+        """The goals of `layout` (an episode's, or after a relocation) for scoring and
+        for the episode record: the snapshot's fields that hold until the goals move, in
+        the record's order (the goals' colours never change within an episode)."""
         self._goal_xyz = layout.goal_positions
         self._goal_positions_ro = read_only(layout.goal_positions)
         self._episode_record = (self._goal_positions_ro, self._goal_colors_ro,
                                 layout.goal_radius, layout.orders, layout.crossings,
                                 self._params.world_size)
-        d2 = np.square(qpos[self._xyz_adr][:, None, :] - layout.goal_positions[None]).sum(-1)
-        within = d2 < self._goal_r2
-        self._inside = np.where(within.any(axis=1), within.argmax(axis=1), -1)
-        self._state_version += 1
 
     def _place_kinematic(self, physics) -> None:
         """Puts replayed avatars where their recording says they are at this step."""
@@ -347,33 +340,20 @@ class GoalCycleTask(composer.Task):
 
     # ---- observations -----------------------------------------------------------------
 
-    def lidar(self, physics) -> np.ndarray:
-        """The focal player's (14, 14, 9) LIDAR reading in the current state."""
-        return self._observe_lidar(physics)
-
-    def cast_lidar(self, physics, player: int = 0, out: np.ndarray | None = None) -> np.ndarray:
-        """Player `player`'s (14, 14, 9) float32 LIDAR reading in the current state, from
-        its own viewpoint (its own body excluded); player 0's is the "lidar" observation.
-
-        out: a C-contiguous float32 array of that shape to write into (returned).
-        """
+    def _check_player(self, player) -> None:
         if not 0 <= player < len(self._avatars):
             raise ValueError(f"player={player!r} is outside the task's players "
                              f"[0, {len(self._avatars) - 1}]")
-        if out is None:
-            out = np.empty((dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
-                           dtype=np.float32)  # every entry is written
-        elif (out.shape != (dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS)
-              or out.dtype != np.float32 or not out.flags.c_contiguous):
-            raise ValueError(f"out has shape {out.shape} and dtype {out.dtype}; expected a "
-                             f"C-contiguous float32 array of shape "
-                             f"{(dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS)}")
-        data = physics.data.ptr
-        qpos = data.qpos
-        self._lidar.cast(physics.model.ptr, data, qpos[self._xyz_adr[player]],
-                         qpos[int(self._yaw_adr[player])], self._avatars[player].handles.body_id,
-                         out.reshape(NUM_RAYS, dims.LIDAR_CHANNELS))
-        return out
+
+    def cast_lidar(self, physics, player: int = 0, out: np.ndarray | None = None) -> np.ndarray:
+        """Player `player`'s (14, 14, 9) float32 LIDAR reading in the current state, from
+        its own viewpoint (its own body excluded); player 0's is the "lidar" observation
+        (both are its avatar's `AvatarObservables.read_lidar`).
+
+        out: a C-contiguous float32 array of that shape to write into (returned).
+        """
+        self._check_player(player)
+        return self._avatars[player].observables.read_lidar(physics, out)
 
     def avatar_sensor(self, physics, player: int = 0) -> tuple[np.ndarray, bool]:
         """Player `player`'s AVATAR sensor in the current state: the nearest other visible
@@ -381,16 +361,8 @@ class GoalCycleTask(composer.Task):
         whether any other player is visible (zeros when none is). Player 0's is the
         "avatar" and "avatar_visible" observations. A hidden (dropped-out) player still
         senses the others; the focal player is never hidden."""
-        if not 0 <= player < len(self._avatars):
-            raise ValueError(f"player={player!r} is outside the task's players "
-                             f"[0, {len(self._avatars) - 1}]")
-        rows = [player] + [i for i, avatar in enumerate(self._avatars)
-                           if i != player and avatar.state.visible]
-        out = np.zeros(3, dtype=np.float32)
-        if len(rows) > 1:
-            geometry.nearest_egocentric_in(physics.data.ptr.qpos, self._xyz_adr[rows],
-                                           int(self._yaw_adr[player]), out)
-        return out, len(rows) > 1
+        self._check_player(player)
+        return self._avatars[player].observables.read_avatar(physics)
 
     def goal_sensor(self, physics, player: int = 0) -> tuple[np.ndarray, bool, float]:
         """Privileged readings of the game's hidden order for player `player` (training
@@ -399,9 +371,7 @@ class GoalCycleTask(composer.Task):
         forward, y left, z up; zeros while it is not fixed), whether it is fixed (the
         direction is known: rules.game.next_goal), and the distance in metres to the
         nearest goal whose entry would pay now (rules.game.paying_goals)."""
-        if not 0 <= player < len(self._avatars):
-            raise ValueError(f"player={player!r} is outside the task's players "
-                             f"[0, {len(self._avatars) - 1}]")
+        self._check_player(player)
         qpos = physics.data.qpos
         here = qpos[self._xyz_adr[player]]
         yaw = float(qpos[int(self._yaw_adr[player])])
@@ -429,23 +399,12 @@ class GoalCycleTask(composer.Task):
                 "avatar_visible": np.asarray(seen, dtype=np.float32),
                 "prev_reward": np.asarray(self._player_rewards[player], dtype=np.float32)}
 
-    def _observe_lidar(self, physics):
-        data = physics.data.ptr
-        qpos = data.qpos
-        reading = np.empty((dims.LIDAR_ROWS, dims.LIDAR_COLS, dims.LIDAR_CHANNELS),
-                           dtype=np.float32)  # every entry is written
-        self._lidar.cast(physics.model.ptr, data, qpos[self._xyz_adr[0]], qpos[self._focal_yaw],
-                         self._focal_body, reading.reshape(NUM_RAYS, dims.LIDAR_CHANNELS))
-        return reading
-
-    def _update_avatar_sensor(self, data) -> None:
-        """The AVATAR sensor, read once per step by both of its observables."""
-        self._avatar_seen = len(self._avatars) > 1 and self._avatars[1].state.visible
-        if self._avatar_seen:
-            geometry.nearest_egocentric_in(data.qpos, self._xyz_adr, self._yaw_adr[0],
-                                           self._avatar_obs)
-        else:
-            self._avatar_obs[:] = 0.0
+    def _update_avatar_sensor(self, physics) -> None:
+        """The focal avatar's AVATAR sensor at an episode's start (`read_avatar`), kept
+        for both of its observables; `after_step` refreshes it once per step, in one
+        call with the goal entries."""
+        reading, self._avatar_seen = self._avatars[0].observables.read_avatar(physics)
+        self._avatar_obs[:] = reading
 
     def _observe_avatar(self, physics):
         return self._avatar_obs.copy()
