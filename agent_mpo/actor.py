@@ -10,7 +10,7 @@ batch of worlds at once (`ActorGroup`; one world is a batch of one). At batch 1 
 call costs more than its arithmetic, and it shares XLA's runtime and thread pool with a
 learner in the same process: on the 2-core machine the jit-compiled step took 1.0 ms
 alone and 2.3 ms beside the learner's thread, this one 0.31 ms and 0.37 ms (with one BLAS
-thread: agent_mpo.process_settings). tests/test_agent_core.py checks it against the
+thread: agent_mpo.process_settings). tests/agent/test_agent_core.py checks it against the
 learner's unroll and the policy head, for the LSTM and the MLP core.
 """
 

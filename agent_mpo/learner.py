@@ -15,7 +15,7 @@ One `step()` samples a batch of sequences and runs one jit-compiled update:
   6. every `target_update_period` steps the target networks take the online weights.
 `make_loss` arranges the computation for speed (flattened heads, the fused LSTM unroll,
 the chunked N-sample critic, no backward pass through the target networks); the plain
-formulation it must equal, value and gradients, is in tests/test_agent_core.py.
+formulation it must equal, value and gradients, is in tests/agent/test_agent_core.py.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def make_loss(networks: Networks):
     """The loss (actor_params, critic_params, duals, target_params, batch, carry, key) ->
     (total, metrics) whose gradients the update applies.
 
-    Arranged for speed without changing the function (tests/test_agent_core.py compares
+    Arranged for speed without changing the function (tests/agent/test_agent_core.py compares
     it, value and gradients, with a plain formulation): every head runs on the flattened
     T x B states, the LSTM through the fused `lstm_unroll`, and the target critic's N
     samples through `Networks.sampled_critic`. The target networks' torso and heads take

@@ -16,9 +16,9 @@ The paper's critic optimiser is "applied only to the critic network" and its act
 optimiser to "policy, encoder, RNN and attention loss networks": the critic's loss also
 trains the shared encoder and LSTM, with the actor's optimiser. (Cutting that gradient
 leaves the belief to the policy and attention losses alone, and the agent then fails to
-learn even a bandit whose answer is in the LIDAR: tests/test_agent_learning.py.)
+learn even a bandit whose answer is in the LIDAR: tests/agent/test_agent_learning.py.)
 
-The learner evaluates the same functions in a faster arrangement (tests/test_agent_core.py
+The learner evaluates the same functions in a faster arrangement (tests/agent/test_agent_core.py
 checks values and gradients against the plain one): `unroll` encodes all T x B steps at
 once and runs the LSTM through `lstm_unroll`, a fused unroll of OptimizedLSTMCell's own
 parameters with a hand-written backward pass; `sampled_critic` evaluates the critic on N
@@ -321,7 +321,7 @@ class Networks:
     def unroll(self, params: Params, carry: Carry, lidar, prev_reward, is_first):
         """Beliefs over a (T, B, ...) sequence; the state resets where is_first (T, B).
 
-        The same function as `torso_step` applied step by step (tests/test_agent_core.py):
+        The same function as `torso_step` applied step by step (tests/agent/test_agent_core.py):
         the encoder runs on all T x B observations at once and the LSTM through the
         fused `lstm_unroll`; the MLP core (-EDAL) has no recurrence to scan.
         """

@@ -365,7 +365,7 @@ def render_card(item: dict[str, Any], index: dict[str, Any]) -> str:
         lines += [f"World {r['seed']} with sampled actions (actor seed {r['actor_seed']}) "
                   f"gives CT {r['ct']:.4f} (E {r['expert']:g}, A_full {r['full']:g}, "
                   f"A_solo {r['solo']:g}, A_half {r['half']:g}); "
-                  "tests/test_pretrained.py reproduces it.", ""]
+                  "tests/agent/test_pretrained.py reproduces it.", ""]
     lines += ["## Known limits", ""] + [f"- {limit}" for limit in item["limits"]] + [""]
     return "\n".join(lines)
 

@@ -99,7 +99,7 @@ class StraightLineExpert(CoPlayer):
 
     It stands in for the expert bot in flat, empty worlds and calibrates the avatar's
     speed: at bot speed 11 it enters about 20 goals per 1800-step episode in a 32 m
-    world with 4 goals, as the paper's expert does (tests/test_calibration.py).
+    world with 4 goals, as the paper's expert does (tests/suite/test_calibration.py).
     """
 
     def __init__(self, speed: float = 11.0, direction: int | None = None):

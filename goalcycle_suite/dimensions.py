@@ -2,7 +2,7 @@
 
 The paper gives the world's sizes but not the avatar's. These are chosen so that a
 standing avatar cannot climb a lying log without jumping, cannot jump over a pillar or
-a raised log, and passes under a raised log only when crouched (tests/test_avatar.py).
+a raised log, and passes under a raised log only when crouched (tests/suite/test_avatar.py).
 """
 
 # Control and physics clocks: 30 agent steps per second, 4 physics substeps each.

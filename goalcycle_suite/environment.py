@@ -12,7 +12,7 @@ hooks, copying its value unless the task says the value is a new array: what
 composer's updater returns for such observables. Otherwise it is composer's step.
 Resets, specs, hooks and observables are composer's own.
 
-`tests/test_trajectory_composer_step.py` checks that this step returns the same time
+`tests/suite/test_trajectory_composer_step.py` checks that this step returns the same time
 steps and MuJoCo states, bit for bit, as `composer.Environment.step`. One difference
 is left: after a physics error (a MuJoCo warning, upon which MuJoCo also resets the
 state) composer stops at the failing substep and this step after the last one.

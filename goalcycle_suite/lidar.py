@@ -20,7 +20,7 @@ pass within the bounding sphere of some co-player's geom (only those can meet on
 with none there is no second cast). A
 heightfield is left out of those calls, because MuJoCo tests every cell for a ray that
 starts inside its bounding box (milliseconds per batch); a compiled grid walk over the
-same triangles replaces it and agrees with `mujoco.mj_ray` (tests/test_lidar.py).
+same triangles replaces it and agrees with `mujoco.mj_ray` (tests/suite/test_lidar.py).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@
 
 World b is the environment `suite.load("goalcycle", task, {"random": seeds[b],
 **task_kwargs})` and plays the same episodes, bit for bit, as that environment stepped
-with the same actions (tests/test_vector_env.py).
+with the same actions (tests/suite/test_vector_env.py).
 
 Auto-reset (dm_env's convention, and Gymnasium's "next step" autoreset), per world:
   - a world whose episode ends returns its LAST time step (its final observation,

@@ -3,7 +3,7 @@
 # for rendering without a GPU (MUJOCO_GL=osmesa), and Xvfb, a virtual display for the
 # human-play window's headless test, and Debian's Chromium with its ChromeDriver
 # (chromium, chromium-driver: /usr/bin/chromium, /usr/bin/chromedriver) for the study
-# page's browser test (tests/test_study_browser.py, Selenium). Installs only what is missing.
+# page's browser test (tests/study/test_study_browser.py, Selenium). Installs only what is missing.
 set -euo pipefail
 missing=()
 ldconfig -p 2>/dev/null | grep -q 'libOSMesa\.so' || missing+=(libosmesa6)

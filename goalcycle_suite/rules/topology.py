@@ -42,7 +42,7 @@ MAX_GOALS = 8
 # random layouts (uniform in a square, Gaussian, jittered points on a circle,
 # a circle around interior points, flattened Gaussians).  Every count listed
 # appeared (the rarest, e.g. 17 for n = 8, thousands of times) and no other
-# did.  tests/test_topology.py repeats that check for n = 4, 5, 6.  For n = 2
+# did.  tests/suite/test_topology.py repeats that check for n = 4, 5, 6.  For n = 2
 # and 3 every pair of edges shares a goal, so nothing can cross.
 _POSSIBLE_CROSSINGS: dict[int, tuple[int, ...]] = {
     2: (0,),
