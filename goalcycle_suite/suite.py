@@ -6,6 +6,12 @@
 `task_kwargs` holds "random" (a seed or np.random.RandomState), any `TaskParams` field,
 and optionally "coplayer_controllers" (a list of `CoPlayer`s that replace the default
 co-players). `environment_kwargs` go to `composer.Environment`.
+
+A world to play (a task or a probe, its seed, overrides and co-player: a bot, a replay
+or a trained agent) is described by `goalcycle_suite.world.WorldSpec`; its
+`build_env(spec)` builds through this registry's core (`task_params`, then
+`build_environment`, what `load` calls), and `spec.task_kwargs()` are `load`'s
+task_kwargs of the same world.
 """
 
 from __future__ import annotations

@@ -57,6 +57,8 @@ def offending(folder: str, forbidden: tuple[str, ...]) -> list[str]:
                                "goalcycle_suite.viewing")),
     ("goalcycle_suite/arenas", ("goalcycle_suite.tasks",)),
     ("goalcycle_suite/bots", ("goalcycle_suite.tasks",)),
+    # A browser trial describes its world (goalcycle_suite.world), never the viewer's.
+    ("goalcycle_suite/study", ("goalcycle_suite.viewing",)),
 ])
 def test_no_module_imports_a_layer_above_it(folder, forbidden):
     assert offending(folder, forbidden) == []

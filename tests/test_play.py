@@ -12,6 +12,7 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite import suite
 from goalcycle_suite.recording import read_trajectory
 from goalcycle_suite.viewing import play
+from goalcycle_suite.world import build_env
 
 
 @pytest.mark.parametrize("keys, expected", [
@@ -126,11 +127,12 @@ def test_command_line_builds_a_probe_world():
     args = argparse.Namespace(task="four_goals", probe="empty_4goal_c0_a", seed=None,
                               episode_length=None, coplayer="replay", agent=None,
                               agent_path=None, dropout="half")
-    env, name = play.build_env(args)
+    spec = play.world_spec(args)
+    env, name = build_env(spec), spec.name
     assert name == "empty_4goal_c0_a"
     assert env.task.params.coplayer == "replay" and env.task.params.dropout == "half"
     args.coplayer = None
-    env, _ = play.build_env(args)
+    env = build_env(play.world_spec(args))
     assert env.task.params.coplayer == "none" and env.task.num_players == 1
 
 

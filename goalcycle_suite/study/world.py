@@ -1,16 +1,17 @@
 """One participant's trial: its environment, its recording and its per-step state.
 
 `TrialWorld` is synchronous and knows nothing of the web: the server builds it in a
-worker thread, then calls `step(keys)` at the control rate from its event loop. The
-environment is built the way the desktop window builds it (`viewing.play.build_env`,
-with the agent co-player loaded lazily through `module:function`), keys become actions
-through `viewing.play.keys_to_action`, and the episode is recorded by the suite's
-`RecordingEnvironment`, so a browser trial's MCAP is like any other recording.
+worker thread, then calls `step(keys)` at the control rate from its event loop. A
+trial's world is a `goalcycle_suite.world.WorldSpec` (`trial_spec`), built by
+`goalcycle_suite.world.build_env` as the desktop window builds its own (with the agent
+co-player loaded lazily through `module:function`), keys become actions through
+`goalcycle_suite.first_person.keys_to_action` (the desktop window's keys), and the
+episode is recorded by the suite's `RecordingEnvironment`, so a browser trial's MCAP is
+like any other recording. Nothing here imports the viewer (`viewing/`).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -24,12 +25,13 @@ from goalcycle_suite import dimensions as dims
 from goalcycle_suite.avatar import COPLAYER_RGBA, FOCAL_RGBA
 from goalcycle_suite.recording import RecordingEnvironment
 from goalcycle_suite.recording.scene import world_update
+from goalcycle_suite.first_person import KEYMAP, eye_camera, focal_pitch, keys_to_action
 from goalcycle_suite.study.studyfile import Trial
-from goalcycle_suite.viewing import play
+from goalcycle_suite.world import WorldSpec, build_env
 
-# The keys a page may report as held: those of the desktop window (viewing.play), less
-# Escape (a participant does not quit a trial).
-KEY_NAMES = tuple(sorted({k for plus, minus in play.KEYMAP.values() for k in plus + minus}))
+# The keys a page may report as held: those of the desktop window (first_person.KEYMAP),
+# less Escape (a participant does not quit a trial).
+KEY_NAMES = tuple(sorted({k for plus, minus in KEYMAP.values() for k in plus + minus}))
 FLUSH_EVERY = 30  # steps per MCAP chunk: a crash or a dropped connection loses < 1 s
 
 
@@ -52,29 +54,16 @@ def world_description(layout) -> dict:
     return _rounded(MessageToDict(update))
 
 
-def build_env(trial: Trial, seed: int | None):
-    """The suite environment of a trial (not reset: a probe's world is its first episode).
-
-    Everything but a replay of a given recording goes through the desktop window's
-    builder (`viewing.play.build_env`); an agent co-player is built there by importing
-    `trial.agent` (module:function) only now, so `goalcycle_suite` never imports the agent
-    package unless a study has an agent trial.
-    """
-    from goalcycle_suite import probes, suite
-    if trial.coplayer == "replay" and trial.recording is not None:
-        kwargs = {"coplayer": "replay", "replay_path": trial.recording, "replay_player": 0,
-                  "dropout": trial.dropout, "episode_length": trial.length}
-        if trial.probe is not None:
-            return probes.load_probe(trial.probe, **kwargs)
-        return suite.load(suite.DOMAIN, trial.task, task_kwargs={"random": seed, **kwargs})
+def trial_spec(trial: Trial, seed: int | None) -> WorldSpec:
+    """The world of a trial (`seed`: the task world's, `Trial.world_seed`; None for a
+    probe): its task or probe, length, dropout and co-player, an agent's factory
+    (`trial.agent`, module:function) and checkpoint, a replay's recording."""
     agent = trial.coplayer == "agent"
-    args = argparse.Namespace(
-        task=trial.task, probe=trial.probe, seed=seed, episode_length=trial.length,
-        coplayer=None if agent else trial.coplayer,
-        agent=trial.agent if agent else None, agent_path=trial.checkpoint if agent else None,
-        dropout=trial.dropout)
-    env, _ = play.build_env(args)
-    return env
+    return WorldSpec(task=trial.task, probe=trial.probe, seed=seed,
+                     episode_length=trial.length, coplayer=trial.coplayer,
+                     dropout=trial.dropout, recording=trial.recording,
+                     agent=trial.agent if agent else None,
+                     agent_path=trial.checkpoint if agent else None)
 
 
 class TrialWorld:
@@ -90,7 +79,7 @@ class TrialWorld:
         self.steps = 0
         self.closed = False
         self._done = False
-        env = build_env(trial, seed)
+        env = build_env(trial_spec(trial, seed))  # not reset: a probe's world is its first episode
         self._base = env
         folder = os.path.dirname(os.path.abspath(self.path))
         os.makedirs(folder, exist_ok=True)
@@ -136,9 +125,8 @@ class TrialWorld:
                 "state": self.state()}
 
     def _eye(self) -> tuple[list[float], float, float]:
-        """The desktop window's first-person camera (viewing.video.eye_camera): position,
+        """The desktop window's first-person camera (first_person.eye_camera): position,
         yaw and pitch."""
-        from goalcycle_suite.viewing.video import eye_camera, focal_pitch
         physics = self._base.physics
         model, data = physics.model.ptr, physics.data.ptr
         pitch = focal_pitch(self._base)
@@ -172,7 +160,7 @@ class TrialWorld:
         """One control step with the keys held now; returns the state message."""
         if self._done:
             raise RuntimeError("the trial is over")
-        action = play.keys_to_action(keys)
+        action = keys_to_action(keys)
         self.timestep = self.env.step(action)
         self.steps += 1
         state = self.state()

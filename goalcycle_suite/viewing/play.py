@@ -20,45 +20,31 @@ episode to its own file).
 The loop is built around an injectable `KeySource` (`GlfwKeys` for the window,
 `ScriptedKeys` for tests and scripted sessions) and an optional display, so it runs
 headless: `PlaySession(env, ScriptedKeys([...]), display=None, realtime=False)`.
+The command line's world is a `goalcycle_suite.world.WorldSpec` (`world_spec(args)`),
+built by `goalcycle_suite.world.build_env`, as the browser study builds its trials'.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import shutil
 import sys
 import tempfile
 import time
-from typing import Iterable, Protocol, Sequence
+from typing import Protocol, Sequence
 
 import numpy as np
 
 from goalcycle_suite import dimensions as dims
-from goalcycle_suite.coplayers import ActorCoPlayer
 from goalcycle_suite.wrappers import EnvironmentWrapper
 
-# action index -> (keys for +1, keys for -1)
-KEYMAP: dict[int, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    0: (("w",), ("s",)),                      # forward / back
-    1: (("a",), ("d",)),                      # strafe left / right
-    2: (("left",), ("right",)),               # turn left (counter-clockwise) / right
-    3: (("up",), ("down",)),                  # look up / down
-    4: (("space",), ("c", "left_control", "right_control")),  # jump / crouch
-}
-QUIT_KEYS = ("escape",)
-HELP = ("W/S move  A/D strafe  arrows turn and look  Space jump  C/Ctrl crouch  Esc quit")
-
-
-def keys_to_action(keys: Iterable[str]) -> np.ndarray:
-    """The (5,) action in {-1, 0, +1} for a set of pressed key names (lower case)."""
-    pressed = {k.lower() for k in keys}
-    action = np.zeros(5)
-    for index, (plus, minus) in KEYMAP.items():
-        action[index] = float(any(k in pressed for k in plus)) - float(
-            any(k in pressed for k in minus))
-    return action
+# The keys and the first-person eye are the suite's (goalcycle_suite.first_person, shared
+# with the browser study), re-exported here: play.KEYMAP, play.keys_to_action.
+from goalcycle_suite.first_person import HELP, KEYMAP, QUIT_KEYS, keys_to_action  # noqa: F401
+# The world is described by goalcycle_suite.world (a WorldSpec, built by build_env);
+# AgentCoPlayer is re-exported here (play.AgentCoPlayer).
+from goalcycle_suite.world import AgentCoPlayer, WorldSpec, WorldSpecError, build_env  # noqa: F401
 
 
 class KeySource(Protocol):
@@ -102,22 +88,6 @@ class ScriptedKeys:
     def closed(self) -> bool:
         """True once a poll found the script spent."""
         return self._spent
-
-
-class AgentCoPlayer(ActorCoPlayer):
-    """Drives a co-player avatar with one Acme-style actor instance (a trained agent)
-    from its own observations: its LIDAR, its AVATAR sensor (nearest other player) and
-    its reward (`coplayers.ActorCoPlayer` with the same actor every episode).
-
-    `bind(env)` is kept for callers that have it; the task attaches itself.
-    """
-
-    def __init__(self, actor):
-        super().__init__(lambda view: actor)
-        self.actor = actor
-
-    def bind(self, env) -> "AgentCoPlayer":
-        return self
 
 
 class GlfwWindow:
@@ -165,7 +135,7 @@ class GlfwWindow:
         return bool(self._glfw.window_should_close(self._window))
 
     def show(self, env, lines: Sequence[str]) -> None:
-        from goalcycle_suite.viewing.video import eye_camera, focal_pitch
+        from goalcycle_suite.first_person import eye_camera, focal_pitch
         mujoco, glfw = self._mujoco, self._glfw
         model, data = env.physics.model.ptr, env.physics.data.ptr
         width, height = glfw.get_framebuffer_size(self._window)
@@ -206,7 +176,7 @@ class FrameDisplay:
         self._every = int(every)
 
     def show(self, env, lines: Sequence[str]) -> None:
-        from goalcycle_suite.viewing.video import focal_pitch
+        from goalcycle_suite.first_person import focal_pitch
         if len(self.lines) % self._every == 0:
             self.frames.append(self._renderer.render(focal_pitch(env)))
         self.lines.append(list(lines))
@@ -311,47 +281,18 @@ class PlaySession:
 # ---- command line ---------------------------------------------------------------------
 
 
-def _load_factory(spec: str):
-    module, _, name = spec.partition(":")
-    if not name:
-        raise ValueError(f"--agent {spec!r} must be module:function")
-    return getattr(importlib.import_module(module), name)
-
-
-def build_env(args):
-    from goalcycle_suite import probes, suite
-    kwargs = {}
-    if args.seed is not None:
-        kwargs["random"] = args.seed
-    if args.episode_length is not None:
-        kwargs["episode_length"] = args.episode_length
-    controllers = None
-    agent = None
+def world_spec(args) -> WorldSpec:
+    """The world the command line describes (`--task`/`--probe`, `--seed`,
+    `--episode-length`, `--coplayer`, `--agent`/`--agent-path`, `--dropout`): `--agent`
+    makes the co-player the agent (whatever `--coplayer` says); alone by default."""
     if args.agent:
-        agent = AgentCoPlayer(_load_factory(args.agent)(args.agent_path) if args.agent_path
-                              else _load_factory(args.agent)())
-        controllers = [agent]
-        kwargs["coplayer"] = "bot"  # an avatar for it; the controller replaces the bot
-    elif args.coplayer:
-        kwargs["coplayer"] = args.coplayer
-    if args.dropout:
-        kwargs["dropout"] = args.dropout
-    if controllers is not None:
-        kwargs["coplayer_controllers"] = controllers
-    if args.probe:
-        if args.coplayer == "replay":
-            env = probes.load_probe(args.probe, **kwargs)
-        else:
-            kwargs.setdefault("coplayer", "none")
-            env = probes.load_probe_world(args.probe, **kwargs)
-        task_name = args.probe
+        coplayer = "agent"
     else:
-        kwargs.setdefault("coplayer", "none")
-        env = suite.load(suite.DOMAIN, args.task, task_kwargs=kwargs)
-        task_name = args.task
-    if agent is not None:
-        agent.bind(env)
-    return env, task_name
+        coplayer = args.coplayer or "none"
+    return WorldSpec(task=None if args.probe else args.task, probe=args.probe or None,
+                     seed=args.seed, episode_length=args.episode_length, coplayer=coplayer,
+                     dropout=args.dropout or None, agent=args.agent or None,
+                     agent_path=(args.agent_path or None) if args.agent else None)
 
 
 def main(argv=None) -> int:
@@ -373,7 +314,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.probe and args.seed is not None:
         parser.error("--seed would change a probe's world; a probe has its own seed")
-    env, task_name = build_env(args)  # not reset here: a probe's world is its first episode
+    try:
+        spec = world_spec(args)
+    except WorldSpecError as error:
+        parser.error(str(error))
+    env = build_env(spec)  # not reset here: a probe's world is its first episode
+    task_name = spec.name
     window = GlfwWindow(env, size=tuple(args.size), title=f"GoalCycle3D: {task_name}")
     metadata = {"task": task_name, "player_name": args.name}
     if args.probe:

@@ -23,7 +23,6 @@ on one CPU core (`MUJOCO_GL=osmesa`); EGL on a GPU is far faster.
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Callable, Iterable, Sequence
 
@@ -32,6 +31,8 @@ import numpy as np
 
 from goalcycle_suite import dimensions as dims
 from goalcycle_suite.coplayers import CoPlayer
+# The first-person eye is the suite's (shared with the browser study); re-exported here.
+from goalcycle_suite.first_person import eye_camera, focal_pitch  # noqa: F401
 
 CAMERA_ALIASES = {
     "top_down": "top_down",
@@ -41,7 +42,6 @@ CAMERA_ALIASES = {
     "first_person": "focal/first_person",
 }
 DEFAULT_SIZE = (480, 640)
-_EYE_AHEAD = 0.3  # metres
 
 
 def camera_names(camera) -> tuple[str, ...]:
@@ -116,27 +116,6 @@ class FrameRenderer:
         self.close()
 
 
-def eye_camera(model, data, name: str, pitch: float, camera: mujoco.MjvCamera | None = None):
-    """A free camera at model camera `name`'s position, looking along its body's heading,
-    tilted up by `pitch` radians (the avatar's look angle). The eye sits 0.3 m ahead of
-    the camera, so that the near clipping plane cuts away the avatar's own sphere and
-    nose, which would otherwise fill the view."""
-    if camera is None:
-        camera = mujoco.MjvCamera()
-    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
-    forward = data.xmat[model.cam_bodyid[cam_id]].reshape(3, 3)[:, 0]
-    yaw = math.atan2(forward[1], forward[0])
-    eye = data.cam_xpos[cam_id] + _EYE_AHEAD * np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    camera.distance = 0.05
-    camera.azimuth = math.degrees(yaw)
-    camera.elevation = math.degrees(pitch)
-    direction = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw),
-                          math.sin(pitch)])
-    camera.lookat[:] = eye + camera.distance * direction
-    return camera
-
-
 def _model_data(physics):
     if isinstance(physics, tuple):
         return physics
@@ -197,15 +176,6 @@ class VideoWriter:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def focal_pitch(env) -> float:
-    """The focal avatar's look angle (radians), 0 when the task does not expose it."""
-    avatars = getattr(env.task, "avatars", None)  # GoalCycleTask's avatar entities
-    try:
-        return float(avatars[0].state.pitch)
-    except (TypeError, IndexError, AttributeError):
-        return 0.0
 
 
 def _as_policy(policy, env) -> tuple[Callable, Callable, Callable]:
