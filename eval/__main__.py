@@ -12,12 +12,11 @@ import argparse
 import os
 import sys
 
-from eval.common import REFERENCE_POLICIES, TRIAL_STEPS, Settings
+from eval.common import REFERENCE_POLICIES, SEED_ROOM, TRIAL_STEPS, Settings
 from eval.parallel import default_workers
 from eval.report import SECTIONS, SECTION_MODULES, build_report, load_section
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN, PROBE_SEED_MIN
 
-SEED_ROOM = 1_000_000          # seeds the sections may draw above --seed-base
 MAX_SEED_BASE = PROBE_SEED_MIN - SEED_ROOM
 
 SECTION_HELP = {

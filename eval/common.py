@@ -5,7 +5,9 @@ Each section is a module `eval/<name>.py` with
     def run(policy: PolicySpec, settings: Settings, out_dir: str) -> SectionResult
 
 that writes its figures (PNG) and recordings (MCAP) under `out_dir` and returns every
-number it measured. `eval/report.py` runs the sections and assembles the report.
+number it measured. `eval/report.py` runs the sections and assembles the report. The
+sections share the table of their worlds' seed offsets (SEED_OFFSETS) and its check
+(eval_seed), the episode-length rule (episode_length) and the file-name tag (file_tag).
 """
 
 from __future__ import annotations
@@ -13,12 +15,67 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
+
 from goalcycle_suite import seeds
 
 REFERENCE_POLICIES = ("random", "oracle", "follower", "remember", "path")
 
 # The paper's trial length: the expert is present for the first 900 steps of an episode.
 TRIAL_STEPS = 900
+
+# Where each section's held-out worlds start above `Settings.seed_base`: world k of a
+# block plays in seed_base + SEED_OFFSETS[block] + k (eval_seed). One table, so no two
+# sections share a world by accident; every block lies below seed_base + SEED_ROOM.
+SEED_OFFSETS: dict[str, int] = {
+    "ct": 0,                        # + 1000 * probe set + k
+    "recall": 10_000,
+    "generalisation/world": 20_000,
+    "generalisation/slices": 21_000,
+    "generalisation/game": 30_000,
+    "generalisation/expert": 40_000,
+    "fidelity": 300_000,            # trial pair k
+    "fidelity/conditions": 350_000,  # the four trajectory conditions' world
+    "neural": 400_000,              # episode i
+    "relocation": 500_000,
+    "selectivity": 600_000,         # following pair k
+    "selectivity/ct": 650_000,      # CT world k
+    "memory": 700_000,              # up to memory.MAX_WORLDS worlds, the last block
+}
+SEED_ROOM = 1_000_000  # seeds the sections may draw above seed_base (eval's --seed-base)
+
+
+def eval_seed(seed_base: int, offset: int = 0) -> int:
+    """A held-out evaluation world's seed: `seed_base + offset` (a SEED_OFFSETS block
+    plus the world's index), checked to be an integer >= 0 below the probes' reserved
+    range (goalcycle_suite.seeds.PROBE_SEED_MIN); `eval_seed(seed)` checks a seed made
+    before."""
+    for name, value in (("seed_base", seed_base), ("offset", offset)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"{name}={value!r}: evaluation seeds are integers")
+    seed = int(seed_base) + int(offset)
+    if seed < 0:
+        raise ValueError(f"seed_base={seed_base}: the evaluation seed {seed} is negative; "
+                         "evaluation seeds must be >= 0")
+    if seed >= seeds.PROBE_SEED_MIN:
+        raise ValueError(f"seed_base={seed_base}: the evaluation seed {seed} lies in or above "
+                         f"the probes' reserved range [{seeds.PROBE_SEED_MIN}, "
+                         f"{seeds.PROBE_SEED_MAX}]; seed_base must leave room below "
+                         f"{seeds.PROBE_SEED_MIN}")
+    return seeds.check_training_seed(seed)
+
+
+def episode_length(settings: "Settings", trials: int = 2) -> int:
+    """An episode of `trials` trials of `settings.trial_steps` (the paper's: two trials,
+    1800 steps, the expert present for the first; shorter where the settings shrink the
+    trial)."""
+    return int(trials) * int(settings.trial_steps)
+
+
+def file_tag(text: str) -> str:
+    """`text` (a policy's label, a recording's name) as a file name: letters, digits,
+    "-", "_" and "." kept, anything else "_"."""
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
 
 
 @dataclasses.dataclass(frozen=True)

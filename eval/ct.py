@@ -31,13 +31,14 @@ from goalcycle_suite import probes, seeds
 from goalcycle_suite.metrics import cultural_transmission
 
 from eval import plotting
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeSpec, eval_seed, play, record_path
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed)
+from eval.episodes import EpisodeSpec, play, record_path
 from eval.parallel import run_jobs
 
 NAME = "ct"
 TITLE = "Cultural transmission on the probe tasks"
-SEED_OFFSET = 0            # held-out worlds: seed_base + SEED_OFFSET + k
+SEED_OFFSET = SEED_OFFSETS["ct"]  # held-out worlds: seed_base + SEED_OFFSET + 1000 * set + k
 DROPOUTS = ("no", "full", "half")
 CONDITIONS = ("human proxy", "bot, probe worlds", "bot, held-out worlds")
 # With Settings.expert_checkpoint (`python -m eval report --expert-checkpoint PATH`): the
@@ -191,7 +192,7 @@ def evaluate(policy: PolicySpec, settings: Settings, config: CTConfig | None = N
              out_dir: str | None = None) -> dict[str, Any]:
     """Every episode of the section; the numbers (per world and aggregated)."""
     config = config or CTConfig.for_settings(settings)
-    length = 2 * settings.trial_steps
+    length = episode_length(settings)
     chosen = worlds(config, settings)
     jobs = [(policy, w.spec(d, length)) for w in chosen for d in DROPOUTS]
     results = run_jobs(play, jobs, settings.workers, settings.progress, "ct episodes")
@@ -216,7 +217,7 @@ def _record(policy, settings, config, chosen, out_dir) -> list[str]:
             seen.add(world.condition)
             picks.append(world)
     picks = picks[:settings.recordings_per_section]
-    length = min(2 * settings.trial_steps, 300) if settings.quick else 2 * settings.trial_steps
+    length = min(episode_length(settings), 300) if settings.quick else episode_length(settings)
     jobs = [(policy, w.spec("half", length, record_path(
         out_dir, f"ct_{w.condition.replace(', ', '_').replace(' ', '_')}_{w.name}_half")))
         for w in picks]

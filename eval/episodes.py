@@ -19,10 +19,10 @@ import dataclasses
 import os
 from typing import Any, Mapping, Sequence
 
-from goalcycle_suite import seeds, suite
+from goalcycle_suite import suite
 from goalcycle_suite.snapshot import Snapshot
 
-from eval.common import PolicySpec
+from eval.common import PolicySpec, file_tag
 from eval.policies import factory
 
 
@@ -256,33 +256,6 @@ def play(policy: PolicySpec, spec: EpisodeSpec) -> EpisodeResult:
                          num_goals=len(snapshot.goal_positions), recording=played.recording)
 
 
-def check_seed(seed: int) -> int:
-    """`seed` itself, checked to be a valid evaluation world seed (>= 0, below the probes'
-    reserved range); for sections that build their own worlds from seed_base + offset."""
-    if seed < 0:
-        raise ValueError(f"seed {seed}: evaluation seeds must be >= 0 (check seed_base)")
-    try:
-        return seeds.check_training_seed(seed)
-    except ValueError:
-        raise ValueError(f"seed {seed} lies in the probes' reserved range; seed_base must "
-                         f"leave room below {seeds.PROBE_SEED_MIN}") from None
-
-
-def eval_seed(seed_base: int, offset: int) -> int:
-    """A held-out evaluation seed: `seed_base + offset`, checked to lie below the probes'
-    reserved range (goalcycle_suite.seeds.PROBE_SEED_MIN)."""
-    seed = int(seed_base) + int(offset)
-    if seed < 0:
-        raise ValueError(f"seed_base={seed_base}: evaluation seeds must be >= 0")
-    try:
-        return seeds.check_training_seed(seed)
-    except ValueError:
-        raise ValueError(f"seed_base={seed_base}: the evaluation seed {seed} lies in the probes' "
-                         f"reserved range; seed_base must leave room below "
-                         f"{seeds.PROBE_SEED_MIN}") from None
-
-
 def record_path(out_dir: str, name: str) -> str:
     """Where a section's recording `name` goes: <out_dir>/recordings/<name>.mcap."""
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-    return os.path.join(out_dir, "recordings", safe + ".mcap")
+    return os.path.join(out_dir, "recordings", file_tag(name) + ".mcap")

@@ -40,15 +40,16 @@ import numpy as np
 from goalcycle_suite import suite
 from goalcycle_suite.rules import game
 
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeObserver, check_seed, run_episode
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed, file_tag)
+from eval.episodes import EpisodeObserver, run_episode
 from eval.parallel import run_jobs
 from eval.plotting import color, pyplot, save
 
 NAME = "fidelity"
 TITLE = "Fidelity: the two-option test"
-SEED_OFFSET = 300_000             # trial pair k plays in world seed_base + 300_000 + k
-CONDITION_SEED_OFFSET = 350_000   # the four trajectory conditions' world
+SEED_OFFSET = SEED_OFFSETS["fidelity"]  # trial pair k plays in world seed_base + 300_000 + k
+CONDITION_SEED_OFFSET = SEED_OFFSETS["fidelity/conditions"]  # the trajectory conditions' world
 GAME_SPACE_TASKS = ("four_goals", "five_goals", "six_goals")  # pair k: GAME_SPACE_TASKS[k % 3]
 CONDITION_TASK = "five_goals"
 DEFAULT_TRIALS = 1000
@@ -184,11 +185,6 @@ def demonstrated_share(agent_moves: Sequence[tuple[int, int]],
 
 
 # ------------------------------------------------------------------ episodes
-def episode_length(settings: Settings) -> int:
-    """Two trials (the paper's 1800 steps; shorter where the settings shrink the trial)."""
-    return 2 * settings.trial_steps
-
-
 def _environment(task: str, seed: int, length: int, condition: str, direction: int | None):
     from goalcycle_suite.bots.expert import ExpertBot
     if condition not in (TRIAL,) + CONDITIONS:
@@ -235,7 +231,7 @@ def play_episode(policy: PolicySpec, task: str, seed: int, length: int, conditio
     or one of CONDITIONS. Returns every player's goal entries [(step, goal)], the game,
     the scores, the expert's direction and last visible step, and the recording's path.
     """
-    env, bot = _environment(task, check_seed(seed), length, condition, direction)
+    env, bot = _environment(task, eval_seed(seed), length, condition, direction)
     reader = _EntryReader()
     played = run_episode(policy, env, reader, record=record,
                          source=f"eval fidelity: {policy.label}",
@@ -263,7 +259,7 @@ def trial_jobs(policy: PolicySpec, settings: Settings, trials: int) -> list[tupl
     length = episode_length(settings)
     jobs = []
     for k in range(trials // 2):
-        seed = check_seed(settings.seed_base + SEED_OFFSET + k)
+        seed = eval_seed(settings.seed_base, SEED_OFFSET + k)
         task = GAME_SPACE_TASKS[k % len(GAME_SPACE_TASKS)]
         for direction in (0, 1):
             jobs.append((policy, task, seed, length, TRIAL, direction))
@@ -565,8 +561,8 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
                         "expert_present": f"cycles completed at steps <= {length // 2}",
                         "after_dropout": f"cycles completed at steps > {length // 2}"}})
 
-    seed = check_seed(settings.seed_base + CONDITION_SEED_OFFSET)
-    tag = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in policy.label)
+    seed = eval_seed(settings.seed_base, CONDITION_SEED_OFFSET)
+    tag = file_tag(policy.label)
     # The four condition episodes are the trajectory figures' source; with
     # recordings_per_section = 0 (the report's baselines) they are recorded to a
     # temporary folder and not kept.

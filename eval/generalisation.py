@@ -41,13 +41,16 @@ from goalcycle_suite.arenas.layout import sample_layout
 from goalcycle_suite.rules import topology
 
 from eval import plotting
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeSpec, eval_seed, play, record_path
+from eval import common
+from eval.common import PolicySpec, SectionResult, Settings, episode_length, eval_seed
+from eval.episodes import EpisodeSpec, play, record_path
 from eval.parallel import run_jobs
 
 NAME = "generalisation"
 TITLE = "Generalisation"
-SEED_OFFSETS = {"world": 20_000, "slices": 21_000, "game": 30_000, "expert": 40_000}
+# Each space's block of the seed table (eval.common.SEED_OFFSETS), by space.
+SEED_OFFSETS = {space: common.SEED_OFFSETS[f"generalisation/{space}"]
+                for space in ("world", "slices", "game", "expert")}
 
 # The paper's Table "In-distribution and out-of-distribution parameter values"
 # (tab:adr-parameters-id-ood): the ranges the evaluated agent was trained on...
@@ -240,7 +243,7 @@ class Job:
 
 def _base(settings: Settings, seed: int, **kwargs) -> dict[str, Any]:
     trial = settings.trial_steps
-    return {"random": seed, "coplayer": "bot", "episode_length": 2 * trial,
+    return {"random": seed, "coplayer": "bot", "episode_length": episode_length(settings),
             "dropout": "half", "dropout_step": trial, "bot_noise": 0.0, **kwargs}
 
 

@@ -69,13 +69,14 @@ import numpy as np
 
 from goalcycle_suite import dimensions, suite
 
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeObserver, check_seed, run_episode
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed, file_tag)
+from eval.episodes import EpisodeObserver, run_episode
 from eval.parallel import run_jobs
 
 NAME = "memory"
 TITLE = "Memory: what is kept of a shown order (Delta_mem)"
-SEED_OFFSET = 700_000      # world k: seed_base + 700_000 + k (other sections use < 700_000)
+SEED_OFFSET = SEED_OFFSETS["memory"]  # world k: seed_base + 700_000 + k (the others use < 700_000)
 MAX_WORLDS = 300_000       # keeps every world below seed_base + 1_000_000 (eval's seed room)
 DEFAULT_WORLDS = 48
 QUICK_WORLDS = 3
@@ -204,13 +205,13 @@ def config_for(policy: PolicySpec, settings: Settings, worlds: int | None = None
     if worlds is None:
         worlds = QUICK_WORLDS if settings.quick else DEFAULT_WORLDS
     trial = int(settings.trial_steps)
-    return MemoryConfig(worlds=worlds, episode_length=2 * trial,
+    return MemoryConfig(worlds=worlds, episode_length=episode_length(settings),
                         switch_step=max(1, trial // 2), task=run_task,
                         task_kwargs=tuple(kwargs.items()))
 
 
 def world_seeds(config: MemoryConfig, seed_base: int) -> list[int]:
-    return [check_seed(int(seed_base) + SEED_OFFSET + k) for k in range(config.worlds)]
+    return [eval_seed(int(seed_base), SEED_OFFSET + k) for k in range(config.worlds)]
 
 
 # ------------------------------------------------------------------ one episode
@@ -298,7 +299,7 @@ def play_world(policy: PolicySpec, mode: str, config: MemoryConfig, seed: int,
         raise ValueError(f"mode={mode!r} does not fit policy kind {policy.kind!r}: reference "
                          "policies act in mode 'reference', checkpoints 'sampled' or 'mean'")
     params = config.params(condition)
-    env = suite.build_environment(params, np.random.RandomState(check_seed(seed)))
+    env = suite.build_environment(params, np.random.RandomState(eval_seed(seed)))
     reader = _MemoryReader(config.switch_step)
     played = run_episode(policy, env, reader, record=record,
                          source=f"eval memory: {policy.label}",
@@ -604,7 +605,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
     write(numbers, out_dir)
     recordings = []
     if settings.recordings_per_section > 0:
-        tag = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in policy.label)
+        tag = file_tag(policy.label)
         mode = measurements(policy)[0][2]
         jobs = [(policy, mode, config, numbers["seeds"][0], c,
                  os.path.join(out_dir, "recordings", f"memory_{tag}_{c}.mcap"))

@@ -30,8 +30,10 @@ from goalcycle_suite import suite
 
 from eval.attention_probe import (INTERVENTIONS, THRESHOLD, TRAIN_FRACTION, fit_probes,
                                   summarise_probes)
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeObserver, check_seed, run_episode
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, eval_seed,
+                         file_tag)
+from eval.common import episode_length as full_episode_length
+from eval.episodes import EpisodeObserver, run_episode
 from eval.goal_neurons import goal_neuron_search
 from eval.neural_figures import (accuracy_figure, attention_figure, goal_neuron_figure,
                                  social_neuron_figure)
@@ -39,7 +41,7 @@ from eval.parallel import run_jobs
 
 NAME = "neural"
 TITLE = "Neural probes: social and goal neurons"
-SEED_OFFSET = 400_000      # episode i plays in world seed_base + 400_000 + i
+SEED_OFFSET = SEED_OFFSETS["neural"]  # episode i plays in world seed_base + 400_000 + i
 TASKS = ("four_goals", "five_goals", "six_goals")  # game space, episode i: TASKS[i % 3]
 DEFAULT_EPISODES = 200
 QUICK_EPISODES = 4
@@ -96,7 +98,7 @@ def record_episode(policy: PolicySpec, task: str, seed: int, length: int,
     params = suite.task_params(task, coplayer="bot", dropout="half",
                                dropout_step=int(dropout_step), episode_length=int(length),
                                bot_noise=0.0)
-    env = suite.build_environment(params, np.random.RandomState(check_seed(seed)))
+    env = suite.build_environment(params, np.random.RandomState(eval_seed(seed)))
     reader = _BeliefReader(policy)
     played = run_episode(policy, env, reader, record=record,
                          source=f"eval neural: {policy.label}",
@@ -124,7 +126,7 @@ def episode_jobs(policy: PolicySpec, settings: Settings, episodes: int, length: 
     tag = _tag(policy)
     jobs = []
     for i in range(episodes):
-        seed = check_seed(settings.seed_base + SEED_OFFSET + i)
+        seed = eval_seed(settings.seed_base, SEED_OFFSET + i)
         record = None
         if out_dir is not None and i < settings.recordings_per_section:
             record = os.path.join(out_dir, "recordings", f"neural_{tag}_episode{i}.mcap")
@@ -144,7 +146,7 @@ def dataset(episodes: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
 
 # ------------------------------------------------------------------ the section
 def _tag(policy: PolicySpec) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in policy.label)
+    return file_tag(policy.label)
 
 
 def not_applicable(policy: PolicySpec) -> SectionResult:
@@ -215,7 +217,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *,
         return not_applicable(policy)
     if episodes is None:
         episodes = QUICK_EPISODES if settings.quick else DEFAULT_EPISODES
-    full_length = 2 * settings.trial_steps
+    full_length = full_episode_length(settings)
     if episode_length is None:
         episode_length = min(QUICK_EPISODE_LENGTH, full_length) if settings.quick else full_length
     if probe_seeds is None:

@@ -27,13 +27,14 @@ import numpy as np
 from goalcycle_suite import probes, seeds
 
 from eval import plotting
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeSpec, eval_seed, play, record_path
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed)
+from eval.episodes import EpisodeSpec, play, record_path
 from eval.parallel import run_jobs
 
 NAME = "recall"
 TITLE = "Recall"
-SEED_OFFSET = 10_000
+SEED_OFFSET = SEED_OFFSETS["recall"]  # bot world k: seed_base + SEED_OFFSET + k
 EXPERTS = ("bot", "human proxy")
 HUMAN_PROBES = tuple(p.name for p in probes.PROBES.values()
                      if not p.complex and p.num_goals == 4)
@@ -67,7 +68,7 @@ class RecallConfig:
 def episode_specs(config: RecallConfig, settings: Settings) -> list[tuple[str, str, EpisodeSpec]]:
     """[(expert, world name, spec)] of the section's episodes."""
     trial = settings.trial_steps
-    timing = {"episode_length": config.trials * trial, "dropout": "half",
+    timing = {"episode_length": episode_length(settings, config.trials), "dropout": "half",
               "dropout_step": trial}
     marks = [trial * (k + 1) for k in range(config.trials)]
     out = []

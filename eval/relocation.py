@@ -33,14 +33,15 @@ import numpy as np
 
 from goalcycle_suite import suite
 
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeObserver, check_seed, run_episode
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed, file_tag)
+from eval.episodes import EpisodeObserver, run_episode
 from eval.parallel import run_jobs
 from eval.plotting import color, pyplot, save
 
 NAME = "relocation"
 TITLE = "Path or order? Goals relocated after the expert drops out"
-SEED_OFFSET = 500_000          # world k: seed_base + 500_000 + k
+SEED_OFFSET = SEED_OFFSETS["relocation"]  # world k: seed_base + 500_000 + k
 TASKS = ("four_goals", "five_goals", "six_goals")  # world k: TASKS[k % 3]
 CONDITIONS = ("none", "new_positions", "permuted_colours")
 CONDITION_TITLES = {"none": "no relocation",
@@ -49,11 +50,6 @@ CONDITION_TITLES = {"none": "no relocation",
 DEFAULT_WORLDS = 30
 QUICK_WORLDS = 3
 MIN_REFERENCE = 1.0   # points after dropout without relocation, for a relative score
-
-
-def episode_length(settings: Settings) -> int:
-    """Two trials: the expert present for the first, the goals moved for the second."""
-    return 2 * int(settings.trial_steps)
 
 
 class _PathReader(EpisodeObserver):
@@ -98,7 +94,7 @@ def play_world(policy: PolicySpec, task: str, seed: int, length: int, relocation
     params = suite.task_params(task, coplayer="bot", dropout="half", episode_length=length,
                                relocation=relocation)
     move = length // 2 + 1  # TaskParams.relocation_at with the default relocation_step
-    env = suite.build_environment(params, np.random.RandomState(check_seed(seed)))
+    env = suite.build_environment(params, np.random.RandomState(eval_seed(seed)))
     reader = _PathReader(move)
     played = run_episode(policy, env, reader, record=record,
                          source=f"eval relocation: {policy.label}",
@@ -123,7 +119,7 @@ def jobs(policy: PolicySpec, settings: Settings, worlds: int) -> list[tuple]:
     length = episode_length(settings)
     out = []
     for k in range(worlds):
-        seed = check_seed(settings.seed_base + SEED_OFFSET + k)
+        seed = eval_seed(settings.seed_base, SEED_OFFSET + k)
         for condition in CONDITIONS:
             out.append((policy, TASKS[k % len(TASKS)], seed, length, condition))
     return out
@@ -249,7 +245,7 @@ def scores_figure(tables: Mapping[str, Mapping[str, Any]], out_png: str) -> str:
 
 # ------------------------------------------------------------------ the section
 def _tag(policy: PolicySpec) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in policy.label)
+    return file_tag(policy.label)
 
 
 def _fmt(cell: Mapping[str, Any], digits: int = 1) -> str:

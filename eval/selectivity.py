@@ -41,15 +41,16 @@ from goalcycle_suite import suite
 from goalcycle_suite.metrics import cultural_transmission
 from goalcycle_suite.tasks.goalcycle import role_coplayer
 
-from eval.common import PolicySpec, SectionResult, Settings
-from eval.episodes import EpisodeObserver, check_seed, run_episode
+from eval.common import (SEED_OFFSETS, PolicySpec, SectionResult, Settings, episode_length,
+                         eval_seed, file_tag)
+from eval.episodes import EpisodeObserver, run_episode
 from eval.parallel import run_jobs
 from eval.plotting import color, pyplot, save
 
 NAME = "selectivity"
 TITLE = "Selectivity: whom does the agent learn from?"
-SEED_OFFSET = 600_000            # following pair k: seed_base + 600_000 + k
-CT_SEED_OFFSET = 650_000         # CT world k: seed_base + 650_000 + k
+SEED_OFFSET = SEED_OFFSETS["selectivity"]        # following pair k: seed_base + 600_000 + k
+CT_SEED_OFFSET = SEED_OFFSETS["selectivity/ct"]  # CT world k: seed_base + 650_000 + k
 TASKS = ("four_goals", "five_goals", "six_goals")
 DISTRACTOR_SETS = {"wrong": ("expert", "wrong"), "noisy": ("expert", "noisy"),
                    "random": ("expert", "random"),
@@ -130,7 +131,7 @@ def play_episode(policy: PolicySpec, task: str, seed: int, length: int, roles: t
                                coplayer_roles=roles, dropout=dropout, episode_length=length)
     bots = [role_coplayer(role, params, direction=(1 - direction) if role == "noisy"
                           else direction) for role in roles]
-    env = suite.build_environment(params, np.random.RandomState(check_seed(seed)),
+    env = suite.build_environment(params, np.random.RandomState(eval_seed(seed)),
                                   coplayer_controllers=bots)
     reader = _EntryReader()
     played = run_episode(policy, env, reader)
@@ -143,11 +144,11 @@ def play_episode(policy: PolicySpec, task: str, seed: int, length: int, roles: t
 
 
 def following_jobs(policy, settings: Settings, pairs: int) -> list[tuple]:
-    length = 2 * settings.trial_steps
+    length = episode_length(settings)
     jobs = []
     for name, roles in DISTRACTOR_SETS.items():
         for k in range(pairs):
-            seed = check_seed(settings.seed_base + SEED_OFFSET + k)
+            seed = eval_seed(settings.seed_base, SEED_OFFSET + k)
             for dropout in DROPOUTS:
                 for direction in (0, 1):
                     jobs.append((policy, TASKS[k % 3], seed, length, roles, direction, dropout))
@@ -155,11 +156,11 @@ def following_jobs(policy, settings: Settings, pairs: int) -> list[tuple]:
 
 
 def ct_jobs(policy, settings: Settings, worlds: int) -> list[tuple]:
-    length = 2 * settings.trial_steps
+    length = episode_length(settings)
     jobs = []
     for name, roles in CT_SETS.items():
         for k in range(worlds):
-            seed = check_seed(settings.seed_base + CT_SEED_OFFSET + k)
+            seed = eval_seed(settings.seed_base, CT_SEED_OFFSET + k)
             for dropout in ("no", "full", "half"):
                 jobs.append((policy, TASKS[k % 3], seed, length, roles, k % 2, dropout))
     return jobs
@@ -320,7 +321,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *, pairs: int | No
                   settings.progress, "selectivity CT episodes")
     numbers = {"following": summarise_following(follow), "ct": summarise_ct(ct),
                "pairs": pairs, "ct_worlds": ct_worlds,
-               "episode_length": 2 * settings.trial_steps,
+               "episode_length": episode_length(settings),
                "distractor_noise": suite.task_params("four_goals").distractor_noise,
                "seeds": sorted({r["seed"] for r in follow + ct})}
     numbers["summary"] = {
@@ -328,7 +329,7 @@ def run(policy: PolicySpec, settings: Settings, out_dir: str, *, pairs: int | No
            e["phases"]["dropout half, after dropout"]["shares"][0]
            for n, e in numbers["following"].items()},
         **{f"CT, {n}": c["CT"]["mean"] for n, c in numbers["ct"].items()}}
-    tag = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in policy.label)
+    tag = file_tag(policy.label)
     figures = [os.path.join("figures", f"selectivity_{tag}_following.png"),
                os.path.join("figures", f"selectivity_{tag}_ct.png")]
     following_figure(numbers["following"], os.path.join(out_dir, figures[0]), policy.label)
