@@ -14,7 +14,7 @@ import sys
 
 from eval.common import REFERENCE_POLICIES, SEED_ROOM, TRIAL_STEPS, Settings
 from eval.parallel import default_workers
-from eval.report import SECTIONS, SECTION_MODULES, build_report, load_section
+from eval.report import SECTIONS, build_report, load_section
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN, PROBE_SEED_MIN
 
 MAX_SEED_BASE = PROBE_SEED_MIN - SEED_ROOM
@@ -217,7 +217,7 @@ def main(argv=None) -> int:
     else:
         if load_section(args.command) is None:
             command.error(f"section {args.command!r} is not available: its module "
-                          f"{SECTION_MODULES[args.command]} (eval/{args.command}.py) is not "
+                          f"eval.{args.command} (eval/{args.command}.py) is not "
                           "in this checkout")
         sections = (args.command,)
     if args.policy is not None and args.policy in args.baselines:

@@ -12,8 +12,10 @@ writes into the output folder
     figures/*.png  the sections' figures; baselines/<name>/figures/*.png theirs
     recordings/*.mcap  a few episodes per section (goalcycle_suite.recording)
 
-Sections are the modules `eval.<name>` of SECTIONS, imported when they run (an import
-error is raised). A section module provides `run(policy, settings, out_dir) ->
+Sections are the modules `eval.<name>` of SECTIONS: SECTION_MODULES maps each name to
+a function that imports its module (`from eval import ct`), called when the section runs,
+so a report imports only the sections it runs, and an import error is raised, never
+skipped. A section module provides `run(policy, settings, out_dir) ->
 SectionResult` and, optionally, `compare(results_by_label, out_dir) -> (markdown,
 figures)` for the table beside the reference policies (without it the report compares
 `numbers["summary"]`, when the section gives one). `section_options[name]` are keyword
@@ -25,14 +27,14 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import importlib
 import json
 import math
 import os
 import subprocess
 import sys
 import time
-from typing import Any, Mapping, Sequence
+from types import ModuleType
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -40,18 +42,65 @@ from goalcycle_suite import seeds
 
 from eval.common import REFERENCE_POLICIES, PolicySpec, SectionResult, Settings
 
-SECTIONS = ("ct", "recall", "generalisation", "fidelity", "neural", "relocation",
-            "selectivity", "memory")
-SECTION_MODULES = {name: f"eval.{name}" for name in SECTIONS}
+
+
+# Each section's module, imported when the section runs (the sections pull in JAX,
+# matplotlib and the agent; a report imports only those it runs).
+def _ct():
+    from eval import ct
+    return ct
+
+
+def _recall():
+    from eval import recall
+    return recall
+
+
+def _generalisation():
+    from eval import generalisation
+    return generalisation
+
+
+def _fidelity():
+    from eval import fidelity
+    return fidelity
+
+
+def _neural():
+    from eval import neural
+    return neural
+
+
+def _relocation():
+    from eval import relocation
+    return relocation
+
+
+def _selectivity():
+    from eval import selectivity
+    return selectivity
+
+
+def _memory():
+    from eval import memory
+    return memory
+
+
+SECTION_MODULES: dict[str, Callable[[], ModuleType]] = {
+    "ct": _ct, "recall": _recall, "generalisation": _generalisation, "fidelity": _fidelity,
+    "neural": _neural, "relocation": _relocation, "selectivity": _selectivity,
+    "memory": _memory,
+}
+SECTIONS = tuple(SECTION_MODULES)
 REFERENCE_LABELS = {"random": "random", "oracle": "solo oracle", "follower": "follower",
                     "remember": "follow-and-remember", "path": "path replayer"}
 
 
-def load_section(name: str):
-    """The section's module."""
+def load_section(name: str) -> ModuleType:
+    """The section's module (imported now, through SECTION_MODULES)."""
     if name not in SECTION_MODULES:
         raise ValueError(f"section {name!r} is not one of {tuple(SECTION_MODULES)}")
-    return importlib.import_module(SECTION_MODULES[name])
+    return SECTION_MODULES[name]()
 
 
 def reference_spec(name: str) -> PolicySpec:

@@ -10,6 +10,7 @@ trials, which keeps the agent's episodes short.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import os
 import re
@@ -254,7 +255,8 @@ def test_generalisation_quick_grid_scores_and_marks_out_of_distribution_cells():
 def test_a_section_whose_imports_fail_is_not_skipped(tmp_path, monkeypatch):
     (tmp_path / "broken_eval_section.py").write_text("import a_module_that_is_not_there_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setitem(report.SECTION_MODULES, "neural", "broken_eval_section")
+    monkeypatch.setitem(report.SECTION_MODULES, "neural",
+                        lambda: importlib.import_module("broken_eval_section"))
     with pytest.raises(ModuleNotFoundError, match="a_module_that_is_not_there_xyz"):
         report.build_report(ref("remember"), QUICK, str(tmp_path / "out"), sections=("neural",))
 
