@@ -14,7 +14,7 @@ import sys
 
 from eval.common import REFERENCE_POLICIES, SEED_ROOM, TRIAL_STEPS, Settings
 from eval.parallel import default_workers
-from eval.report import SECTIONS, build_report, load_section
+from eval.report import SECTIONS, build_report
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN, PROBE_SEED_MIN
 
 MAX_SEED_BASE = PROBE_SEED_MIN - SEED_ROOM
@@ -203,10 +203,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from agent_mpo.process_settings import limit_blas_threads
     limit_blas_threads()  # agents act one observation at a time (this process only)
-    # Worker processes (eval.parallel.run_jobs, spawned) load OpenBLAS afresh and would
-    # start its default threads (5x slower acting on a busy 2-core machine): the one-thread
-    # setting reaches them through the environment they inherit.
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    # (eval.parallel.run_jobs's worker processes set their own one BLAS thread.)
     if args.command is None:
         parser.print_help(sys.stderr)
         parser.exit(2, "\npython -m eval: error: name a command: report or one of "
@@ -215,10 +212,6 @@ def main(argv=None) -> int:
     if args.command == "report":
         sections = args.sections
     else:
-        if load_section(args.command) is None:
-            command.error(f"section {args.command!r} is not available: its module "
-                          f"eval.{args.command} (eval/{args.command}.py) is not "
-                          "in this checkout")
         sections = (args.command,)
     if args.policy is not None and args.policy in args.baselines:
         command.error(f"--baselines {','.join(args.baselines)}: {args.policy!r} is the policy "
@@ -247,7 +240,7 @@ def main(argv=None) -> int:
             command.error(f"--checkpoint {args.checkpoint!r}: not a readable agent checkpoint "
                           f"({type(error).__name__}: {error})")
     section_options = {}
-    if "memory" in sections and load_section("memory") is not None:
+    if "memory" in sections:
         from eval import memory
         try:  # one setting for the policy and its baselines: the same worlds
             section_options["memory"] = {"config": memory.config_for(

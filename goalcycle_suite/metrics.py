@@ -182,13 +182,27 @@ def default_workers() -> int:
                else (os.cpu_count() or 1))
 
 
+def _one_blas_thread() -> None:
+    """A pool worker's BLAS at one thread, for the worker's life: OpenBLAS's default
+    threads gain nothing on one observation at a time and wait for cores the other workers
+    hold (acting about 5x slower on a busy 2-core machine)."""
+    import threadpoolctl
+    global _BLAS_LIMIT
+    _BLAS_LIMIT = threadpoolctl.threadpool_limits(limits=1, user_api="blas")
+
+
+_BLAS_LIMIT = None  # the worker's limit, kept for the worker's life
+
+
 def run_jobs(function: Callable[..., Any], jobs: Sequence[tuple], workers: int = 1,
              progress: bool = True, description: str = "episodes") -> list[Any]:
     """[function(*job) for job in jobs], in order, in `workers` processes (spawned).
 
     Every job is a picklable function and arguments that fix its episode completely (its
     world seed among them), so 1 or N processes give the same results in the same order.
-    With one worker or one job everything runs in this process.
+    With one worker or one job everything runs in this process (its settings untouched);
+    the worker processes, which the pool owns, each use one BLAS thread
+    (`_one_blas_thread`), since their episodes multiply one observation at a time.
     """
     if workers < 1:
         raise ValueError(f"workers={workers!r} must be >= 1")
@@ -204,7 +218,8 @@ def run_jobs(function: Callable[..., Any], jobs: Sequence[tuple], workers: int =
             return results
         context = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)),
-                                                    mp_context=context) as pool:
+                                                    mp_context=context,
+                                                    initializer=_one_blas_thread) as pool:
             futures = [pool.submit(function, *job) for job in jobs]
             for _ in concurrent.futures.as_completed(futures):
                 bar.update(1)

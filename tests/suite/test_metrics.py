@@ -89,6 +89,21 @@ def test_followers_alone_in_the_world_stand_still(name):
     assert len(snapshot.players) == 1 and snapshot.players[0].score == 0
 
 
+def blas_threads(_) -> int:
+    """This process's BLAS threads (a job for the pool's workers)."""
+    import threadpoolctl
+    return max(lib["num_threads"] for lib in threadpoolctl.threadpool_info()
+               if lib["user_api"] == "blas")
+
+
+def test_the_pool_workers_use_one_blas_thread_and_the_caller_keeps_its_own():
+    import threadpoolctl
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        assert metrics.run_jobs(blas_threads, [(0,), (1,)], workers=2, progress=False) == [1, 1]
+        # One worker runs the jobs here, in the caller's process, whose setting is its own.
+        assert metrics.run_jobs(blas_threads, [(0,)], workers=1, progress=False) == [2]
+
+
 def test_the_pool_keeps_the_jobs_order_in_any_number_of_processes():
     jobs = [(2, 3), (3, 2), (5, 1)]
     assert metrics.run_jobs(pow, jobs, workers=1, progress=False) == [8, 9, 5]
