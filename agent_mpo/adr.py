@@ -100,6 +100,12 @@ class Orchestrator:
                 kwargs.pop("coplayer_roles", None)
                 if self.config.solo_practice_goals:
                     kwargs["num_goals"] = self.config.solo_practice_goals
+        if self.config.show_then_leave_share > 0 and kwargs.get("coplayer") != "none":
+            # Its own stream too: the other sets keep the task's dropout as drawn before.
+            leave = np.random.default_rng([self._seed, index, 0x5E1])
+            if leave.random() < self.config.show_then_leave_share:
+                kwargs["dropout"] = "half"
+                kwargs["dropout_step"] = self.config.show_then_leave_step
         return Assignment(index, world_seed, kwargs, boundary, self.config.episodes_per_task,
                           shaping_scale=self.config.shaping_scale_at(env_steps))
 

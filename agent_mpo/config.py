@@ -32,6 +32,8 @@ ABLATIONS = {
 # The ADR ablations keep MEDAL's switches; the value is agent_mpo.adr's task-sampling mode.
 ADR_ABLATIONS = {"MEDAL-ADR": "adr", "MEDAL--DR": "dr", "MEDAL---": "fixed"}
 ALL_ABLATIONS = tuple(ABLATIONS) + tuple(ADR_ABLATIONS)
+# What the next-goal head predicts (MPOConfig.next_goal_target).
+NEXT_GOAL_TARGETS = ("position", "colour")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,11 +116,14 @@ class MPOConfig:
     # agent remembers". PRIVILEGED: the next-goal head's target and the shaping read the
     # game's hidden order (wrappers.GoalSensor); neither is ever a network input, and
     # neither reaches an evaluation or the training-CT episodes.
-    # The next-goal head: beside the attention head, an MLP of the belief regressing the
-    # egocentric position of the goal that pays next (/ next_goal_scale), L1, masked until
-    # the direction is fixed; its loss is weighted next_goal_weight.
+    # The next-goal head: beside the attention head, an MLP of the belief predicting the
+    # goal that pays next, masked until the direction is fixed, its loss weighted
+    # next_goal_weight. next_goal_target "position": its egocentric position
+    # (/ next_goal_scale), L1; "colour": its colour among the palette's, cross-entropy
+    # (what memory of the order alone decides).
     next_goal_weight: float = 0.0
     next_goal_scale: float = 16.0   # metres
+    next_goal_target: str = "position"
     # Potential-based shaping towards the nearest goal that pays, once no co-player is
     # visible: F = k (gamma phi(s') - phi(s)), phi = -(that distance), k = shaping_scale
     # per metre until env step shaping_fade_start, then linearly to 0 at shaping_fade_end
@@ -130,6 +135,11 @@ class MPOConfig:
     # in games of solo_practice_goals goals (0: the task's own).
     solo_practice_share: float = 0.0
     solo_practice_goals: int = 0
+    # Show then leave as a share: this share of the parameter sets that have a co-player
+    # shows the expert for the first show_then_leave_step steps only (dropout "half" at
+    # that step); the others keep the task's own dropout, so following stays in the mix.
+    show_then_leave_share: float = 0.0
+    show_then_leave_step: int = 450
 
     # Task used by run.py unless --task says otherwise.
     task: str = "four_goals"
@@ -160,6 +170,9 @@ class MPOConfig:
         for name in ("next_goal_weight", "shaping_scale"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0 (0: off)")
+        if self.next_goal_target not in NEXT_GOAL_TARGETS:
+            raise ValueError(f"next_goal_target={self.next_goal_target!r} is not one of "
+                             f"{list(NEXT_GOAL_TARGETS)}")
         if not self.next_goal_scale > 0:
             raise ValueError(f"next_goal_scale={self.next_goal_scale!r} must be > 0 (metres)")
         if self.shaping_fade_start < 0 or (self.shaping_fade_end != 0 and
@@ -168,6 +181,15 @@ class MPOConfig:
                              f"shaping_fade_end={self.shaping_fade_end!r} 0 (no fade) or after it")
         if not 0.0 <= self.solo_practice_share <= 1.0:
             raise ValueError(f"solo_practice_share={self.solo_practice_share!r} must lie in [0, 1]")
+        if not 0.0 <= self.show_then_leave_share <= 1.0:
+            raise ValueError(f"show_then_leave_share={self.show_then_leave_share!r} must lie "
+                             "in [0, 1]")
+        if self.show_then_leave_share > 0 and not self.dropout:
+            raise ValueError(f"show_then_leave_share={self.show_then_leave_share!r} needs expert "
+                             f"dropout, which ablation {self.ablation!r} turns off")
+        if not self.show_then_leave_step >= 1:
+            raise ValueError(f"show_then_leave_step={self.show_then_leave_step!r} must be >= 1 "
+                             "(an environment step of the episode)")
         if self.solo_practice_goals != 0 and not 2 <= self.solo_practice_goals <= 8:
             raise ValueError(f"solo_practice_goals={self.solo_practice_goals!r} must be 0 (the "
                              "task's own) or in [2, 8]")
@@ -287,13 +309,15 @@ PRESETS: dict[str, MPOConfig] = {
 # What a resumed run may change (`run.py --set` on an existing logdir): how the learner
 # samples, unrolls and paces itself, and how hard the action penalty pulls
 # (action_penalty_epsilon, while it stays on: its dual is in a checkpoint only when it is
-# on), and the training tasks' shaping and solo practice. None of them shapes what a checkpoint holds (the parameters, the optimiser and
-# dual states); everything else is fixed by the first run.
+# on), and the training tasks' shaping, solo practice and show-then-leave share. None of
+# them shapes what a checkpoint holds (the parameters, the optimiser and dual states);
+# everything else is fixed by the first run.
 RESUME_CHANGEABLE = frozenset({
     "unroll_length", "burn_in", "batch_size", "samples_per_insert", "replay_capacity",
     "min_replay_size", "rate_limit_buffer", "param_sync_period", "diagnostics_period",
     "action_penalty_epsilon", "shaping_scale", "shaping_fade_start", "shaping_fade_end",
-    "solo_practice_share", "solo_practice_goals"})
+    "solo_practice_share", "solo_practice_goals", "show_then_leave_share",
+    "show_then_leave_step"})
 
 
 # The file in a logdir where run.py records a resumed run's changes (one JSON line each).

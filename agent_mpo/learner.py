@@ -151,14 +151,22 @@ def make_loss(networks: Networks):
         extra = {}
         if config.next_goal_weight > 0:
             # PRIVILEGED: the goal that pays next (wrappers.GoalSensor), masked until the
-            # direction is fixed; the same masked L1 as the attention loss.
+            # direction is fixed: its position, the same masked L1 as the attention loss,
+            # or its colour, a masked cross-entropy.
             predicted = unflat(networks.next_goal(params, beliefs))
-            next_goal = losses.attention_loss(
-                predicted, batch["next_goal"] / config.next_goal_scale, batch["next_goal_known"])
+            known = batch["next_goal_known"]
+            extra = {"next_goal_known": jnp.mean(known)}
+            if config.next_goal_target == "position":
+                next_goal = losses.attention_loss(
+                    predicted, batch["next_goal"] / config.next_goal_scale, known)
+            else:
+                next_goal = losses.masked_cross_entropy(predicted, batch["next_goal_colour"],
+                                                        known)
+                extra["next_goal_accuracy"] = losses.masked_accuracy(
+                    predicted, batch["next_goal_colour"], known)
             w_next_goal = loss_weights[3] if len(loss_weights) > 3 else 1.0
             total = total + w_next_goal * config.next_goal_weight * next_goal
-            extra = {"next_goal_loss": next_goal,
-                     "next_goal_known": jnp.mean(batch["next_goal_known"])}
+            extra["next_goal_loss"] = next_goal
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss,
                    "attention_loss": attention, **extra, "q_mean": q_online.mean(),
                    "target_mean": targets.mean(), **mpo_stats,

@@ -26,6 +26,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import rlax
 
 from agent_mpo.config import MPOConfig
@@ -542,3 +543,35 @@ def attention_loss(predicted: Array, target: Array, visible: Array) -> Array:
     diff = jnp.where(mask, predicted - safe_target, 0.0)
     per_step = jnp.sum(jnp.abs(diff), axis=-1)  # [T, B]
     return jnp.sum(per_step) / per_step.size
+
+
+def masked_cross_entropy(logits: Array, labels: Array, mask: Array) -> Array:
+    """Masked cross-entropy of class `labels` under `logits` (the next-goal head's
+    colour target).
+
+    loss = sum_{t,b} mask[t,b] * -log softmax(logits[t,b])[labels[t,b]] / (T * B)
+
+    Divided by T*B as attention_loss is, so a batch with nothing known gives exactly 0.
+    Labels where the mask is off may hold anything (-1: unknown); they reach neither the
+    value nor the gradient.
+
+    Args:
+      logits: [T, B, K] unnormalised log-probabilities.
+      labels: [T, B] integer classes in [0, K) where mask is on.
+      mask: [T, B] bool (or 0/1).
+
+    Returns:
+      [] loss.
+    """
+    chex.assert_rank([logits, labels, mask], [3, 2, 2])
+    on = jnp.asarray(mask).astype(bool)
+    safe = jnp.where(on, labels, 0).astype(jnp.int32)
+    per_step = optax.softmax_cross_entropy_with_integer_labels(logits, safe)
+    return jnp.sum(jnp.where(on, per_step, 0.0)) / per_step.size
+
+
+def masked_accuracy(logits: Array, labels: Array, mask: Array) -> Array:
+    """The share of masked-in steps whose most likely class is the label (0 with none)."""
+    on = jnp.asarray(mask).astype(bool)
+    hits = jnp.where(on, jnp.argmax(logits, axis=-1) == labels, False)
+    return jnp.sum(hits) / jnp.maximum(jnp.sum(on), 1)

@@ -11,7 +11,8 @@ Flax linen rather than Haiku: it is maintained, and its init/apply functions kee
 parameters a plain tree, which the target networks, the optimisers' partition and the
 checkpoints all use as is. Parameter tree: {"torso", "policy", "critic", "attention"},
 and "next_goal" with config.next_goal_weight > 0 (belief --> MLP 32, 64 --> the next
-goal's egocentric position / next_goal_scale: a PRIVILEGED target, never an input).
+goal's egocentric position / next_goal_scale, or logits over its colour: a PRIVILEGED
+target, never an input).
 The paper's critic optimiser is "applied only to the critic network" and its actor
 optimiser to "policy, encoder, RNN and attention loss networks": the critic's loss also
 trains the shared encoder and LSTM, with the actor's optimiser. (Cutting that gradient
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from agent_mpo.config import MPOConfig
+from goalcycle_suite.dimensions import GOAL_PALETTE
 
 Params = Any
 Carry = tuple[jax.Array, jax.Array]  # (cell, hidden) for the LSTM; the MLP carries zeros
@@ -267,8 +269,10 @@ class AttentionHead(nn.Module):
 
 
 class NextGoalHead(nn.Module):
-    """belief -> the egocentric position of the goal that pays next / next_goal_scale
-    (config.next_goal_weight > 0 only): a PRIVILEGED auxiliary target, never an input."""
+    """belief -> the goal that pays next (config.next_goal_weight > 0 only), a PRIVILEGED
+    auxiliary target, never an input: its egocentric position / next_goal_scale
+    (next_goal_target "position", 3 numbers) or logits over its colour (next_goal_target
+    "colour", one per dimensions.GOAL_PALETTE entry)."""
 
     config: MPOConfig
 
@@ -277,7 +281,8 @@ class NextGoalHead(nn.Module):
         x = belief
         for size in self.config.attention_sizes:
             x = nn.relu(nn.Dense(size)(x))
-        return nn.Dense(3)(x)
+        outputs = 3 if self.config.next_goal_target == "position" else len(GOAL_PALETTE)
+        return nn.Dense(outputs)(x)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,6 +28,7 @@ FIELDS = {
     # PRIVILEGED next-goal target (wrappers.GoalSensor; zeros when a world has none).
     "next_goal": ((3,), np.float32),
     "next_goal_known": ((), np.float32),
+    "next_goal_colour": ((), np.int32),    # its palette index (-1: not fixed)
     "is_first": ((), np.bool_),
     "action": ((5,), np.float32),          # the pre-tanh Gaussian sample u
     "behaviour_log_prob": ((), np.float32),
@@ -104,6 +105,7 @@ class SequenceAdder:
             "avatar": observation["avatar"], "avatar_visible": observation["avatar_visible"],
             "next_goal": observation.get("next_goal", _NO_NEXT_GOAL),
             "next_goal_known": observation.get("next_goal_known", 0.0),
+            "next_goal_colour": observation.get("next_goal_colour", -1),
             "is_first": is_first, "action": action, "behaviour_log_prob": behaviour_log_prob,
             "reward": reward, "discount": discount, "acted": acted})
         self._states.append(state)

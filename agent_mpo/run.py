@@ -139,6 +139,10 @@ def parse_args(argv=None):
         args.config = requested_config(args)
         from goalcycle_suite import suite
         suite.task_params(args.config.task, **args.config.task_kwargs())
+        if args.config.show_then_leave_share > 0:   # the step must lie in the episode
+            suite.task_params(args.config.task, **{
+                **args.config.task_kwargs(), "dropout": "half",
+                "dropout_step": args.config.show_then_leave_step})
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     return args

@@ -182,7 +182,8 @@ def privileged(config) -> list[str]:
                    "the attention loss's target, masked where none is visible")
     if config.next_goal_weight > 0:
         out.append(f"the goal that pays next (wrappers.GoalSensor) as the next-goal head's "
-                   f"target (next_goal_weight {config.next_goal_weight:g})")
+                   f"target, its {config.next_goal_target} (next_goal_weight "
+                   f"{config.next_goal_weight:g})")
     if config.shaping_scale > 0:
         out.append(f"potential-based shaping towards the goal that pays next once the expert "
                    f"is gone, in the stored return only (shaping_scale {config.shaping_scale:g})")

@@ -46,21 +46,23 @@ class EnvironmentWrapper(dm_env.Environment):
 
 # The observations GoalSensor adds: privileged readings of the hidden order, for training
 # targets and shaping (never a network input, never an evaluation's).
-GOAL_SENSOR_KEYS = ("next_goal", "next_goal_known", "paying_goal_distance")
+GOAL_SENSOR_KEYS = ("next_goal", "next_goal_known", "next_goal_colour", "paying_goal_distance")
 
 
 class GoalSensor(EnvironmentWrapper):
     """Adds the focal player's privileged goal readings (GoalCycleTask.goal_sensor) to
     every observation: "next_goal" (3,) float32, the goal that pays next in the player's
     frame (zeros until the direction is fixed), "next_goal_known" () float32 (1 once it
-    is), and "paying_goal_distance" () float32, metres to the nearest goal whose entry
-    would pay now. Like the AVATAR sensor they read the game's hidden state: loss
+    is), "next_goal_colour" () int32, that goal's index in dimensions.GOAL_PALETTE (-1
+    until the direction is fixed), and "paying_goal_distance" () float32, metres to the
+    nearest goal whose entry would pay now. Like the AVATAR sensor they read the game's hidden state: loss
     targets and shaping only."""
 
     def _with_goals(self, timestep):
         offset, known, distance = self._env.task.goal_sensor(self._env.physics)
         observation = {**timestep.observation, "next_goal": offset,
                        "next_goal_known": np.float32(known),
+                       "next_goal_colour": np.int32(self._env.task.next_goal_colour()),
                        "paying_goal_distance": np.float32(distance)}
         return timestep._replace(observation=observation)
 
@@ -74,4 +76,5 @@ class GoalSensor(EnvironmentWrapper):
         return {**self._env.observation_spec(),
                 "next_goal": specs.Array((3,), np.float32, "next_goal"),
                 "next_goal_known": specs.Array((), np.float32, "next_goal_known"),
+                "next_goal_colour": specs.Array((), np.int32, "next_goal_colour"),
                 "paying_goal_distance": specs.Array((), np.float32, "paying_goal_distance")}

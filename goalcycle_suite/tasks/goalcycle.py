@@ -387,6 +387,13 @@ class GoalCycleTask(composer.Task):
             out[:] = (c * dx + s * dy, -s * dx + c * dy, dz)
         return out, goal is not None, nearest
 
+    def next_goal_colour(self, player: int = 0) -> int:
+        """Privileged, as goal_sensor: the palette index (dimensions.GOAL_PALETTE) of the
+        goal that pays next for player `player`, or -1 while its direction is not fixed."""
+        self._check_player(player)
+        goal = game.next_goal(self._game_states[player], self._layout.orders)
+        return -1 if goal is None else int(self._layout.goal_color_ids[goal])
+
     def player_observation(self, physics, player: int) -> dict[str, np.ndarray]:
         """Player `player`'s observation in the current state, with the keys, shapes and
         dtypes of the environment's: "lidar" (14, 14, 9) float32 from its own viewpoint,

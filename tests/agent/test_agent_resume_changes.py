@@ -86,7 +86,8 @@ def test_the_changeable_fields_leave_a_checkpoint_loadable():
                "replay_capacity": 50, "min_replay_size": 4, "rate_limit_buffer": 8.0,
                "param_sync_period": 3, "diagnostics_period": 7,
                "action_penalty_epsilon": 1e-2, "shaping_scale": 0.1, "shaping_fade_start": 10,
-               "shaping_fade_end": 20, "solo_practice_share": 0.5, "solo_practice_goals": 3}
+               "shaping_fade_end": 20, "solo_practice_share": 0.5, "solo_practice_goals": 3,
+               "show_then_leave_share": 0.5, "show_then_leave_step": 300}
     assert set(changed) == RESUME_CHANGEABLE
     assert shapes(penalised.replace(**changed)) == shapes(penalised)
     assert shapes(SMOKE) != shapes(penalised)

@@ -144,6 +144,11 @@ def test_set_overrides_fields_and_task_parameters_and_names_what_is_wrong(tmp_pa
     with pytest.raises(SystemExit):
         run.parse_args(["--set", "task.no_such_parameter=1", "--logdir", str(tmp_path / "bad")])
     assert "no_such_parameter" in capsys.readouterr().err
+    # A show-then-leave step past the episode's end is refused by name too.
+    with pytest.raises(SystemExit):
+        run.parse_args(["--preset", "smoke", "--set", "show_then_leave_share=0.5", "--set",
+                        "show_then_leave_step=5000", "--logdir", str(tmp_path / "bad")])
+    assert "dropout_step=5000" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
     args = run.parse_args(["--preset", "smoke", "--set", "epsilon=0.3",
                            "--logdir", str(tmp_path / "good")])

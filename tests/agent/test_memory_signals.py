@@ -4,11 +4,12 @@ practice, and that none of them reaches a network input or the game's reward."""
 
 import dm_env
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from dm_env import specs
 
-from agent_mpo import checkpoint
+from agent_mpo import checkpoint, losses
 from agent_mpo.actor import Actor
 from agent_mpo.adr import Assignment, Orchestrator
 from agent_mpo.acting_loop import with_training_signals
@@ -79,6 +80,8 @@ def test_goal_sensor_reads_the_goal_that_pays_next_in_the_players_frame():
         state = task._game_states[0]
         goal = game.next_goal(state, task.layout.orders)
         assert bool(obs["next_goal_known"]) == (goal is not None)
+        assert obs["next_goal_colour"] == (-1 if goal is None
+                                           else task.layout.goal_color_ids[goal])
         paying = game.paying_goals(state, task.layout.orders)
         distances = [np.linalg.norm(task.layout.goal_positions[g][:2] - me.position[:2])
                      for g in paying]
@@ -238,9 +241,13 @@ def test_the_fade_takes_the_shaping_linearly_to_zero():
     ({"shaping_scale": -1.0}, "shaping_scale=-1.0 must be >= 0"),
     ({"next_goal_weight": float("nan")}, "next_goal_weight=nan must be >= 0"),
     ({"next_goal_scale": 0.0}, "next_goal_scale=0.0 must be > 0"),
+    ({"next_goal_target": "angle"}, r"next_goal_target='angle' is not one of \['position', 'colour'\]"),
     ({"shaping_fade_start": 10, "shaping_fade_end": 5}, "shaping_fade_end=5"),
     ({"solo_practice_share": 1.5}, r"solo_practice_share=1.5 must lie in \[0, 1\]"),
     ({"solo_practice_goals": 9}, "solo_practice_goals=9"),
+    ({"show_then_leave_share": -0.1}, r"show_then_leave_share=-0.1 must lie in \[0, 1\]"),
+    ({"show_then_leave_step": 0}, "show_then_leave_step=0 must be >= 1"),
+    ({"show_then_leave_share": 0.5, "ablation": "ME-AL"}, "ablation 'ME-AL' turns off"),
 ])
 def test_bad_signal_settings_are_refused_by_name(changes, message):
     with pytest.raises(ValueError, match=message):
@@ -262,6 +269,23 @@ def test_solo_practice_takes_its_share_of_sets_and_leaves_the_others_as_they_wer
     suite.task_params(SMOKE.task, **alone[0].task_kwargs)   # a valid task
 
 
+def test_show_then_leave_takes_its_share_of_the_sets_with_an_expert_and_keeps_the_rest():
+    plain = Orchestrator(SMOKE, seed=3)
+    mixed = Orchestrator(SMOKE.replace(show_then_leave_share=0.5, show_then_leave_step=60,
+                                       solo_practice_share=0.25), seed=3)
+    sets = [(plain.next_assignment(), mixed.next_assignment()) for _ in range(400)]
+    assert all(a.world_seed == b.world_seed for a, b in sets)
+    with_expert = [(a, b) for a, b in sets if b.task_kwargs["coplayer"] != "none"]
+    leaving = [b for _, b in with_expert if b.task_kwargs.get("dropout_step") == 60]
+    assert 0.4 < len(leaving) / len(with_expert) < 0.6
+    assert all(b.task_kwargs["dropout"] == "half" for b in leaving)
+    assert all(a.task_kwargs == b.task_kwargs for a, b in with_expert if b not in leaving)
+    assert all("dropout_step" not in b.task_kwargs for _, b in sets
+               if b.task_kwargs["coplayer"] == "none")
+    params = suite.task_params(SMOKE.task, **leaving[0].task_kwargs)   # a valid task
+    assert params.dropout == "half" and params.dropout_step == 60
+
+
 # ---- the next-goal head ------------------------------------------------------------------
 
 def _learner(config, seed=0):
@@ -270,7 +294,7 @@ def _learner(config, seed=0):
     return Learner(networks, replay, seed=seed), replay
 
 
-def _fill(replay, config, known):
+def _fill(replay, config, known, colour=-1):
     rng = np.random.default_rng(0)
     adder = make_adder(replay, config)
     for i in range(config.sequence_length * 4):
@@ -278,7 +302,8 @@ def _fill(replay, config, known):
                        "prev_reward": np.float32(0.0), "avatar": np.zeros(3, np.float32),
                        "avatar_visible": np.float32(0.0),
                        "next_goal": np.array([3.0, -2.0, 0.0], np.float32),
-                       "next_goal_known": np.float32(known)}
+                       "next_goal_known": np.float32(known),
+                       "next_goal_colour": np.int32(colour)}
         adder.add(observation, i == 0, np.zeros((2, config.core_size), np.float32),
                   rng.standard_normal(5).astype(np.float32), -3.0, 0.0, 1.0)
 
@@ -293,6 +318,40 @@ def test_the_next_goal_head_learns_its_target_and_is_masked_until_the_goal_is_kn
     _fill(replay, config, known=1.0)
     losses = [float(learner.step()["next_goal_loss"]) for _ in range(150)]
     assert losses[0] > 0 and np.mean(losses[-10:]) < 0.5 * losses[0]
+
+
+def test_the_colour_target_learns_the_next_goals_colour_and_ignores_unknown_labels():
+    config = SMOKE.replace(next_goal_weight=1.0, next_goal_target="colour")
+    learner, replay = _learner(config)
+    belief = jnp.zeros((1, config.core_size))
+    assert learner.networks.next_goal(learner.state.params, belief).shape == (1, 8)
+    _fill(replay, config, known=0.0, colour=-1)               # unknown labels are masked
+    metrics = learner.step()
+    assert float(metrics["next_goal_loss"]) == 0.0
+    assert all(np.isfinite(float(v)) for v in metrics.values() if np.ndim(v) == 0)
+    learner, replay = _learner(config)
+    _fill(replay, config, known=1.0, colour=5)
+    steps = [learner.step() for _ in range(150)]
+    losses = [float(m["next_goal_loss"]) for m in steps]
+    assert losses[0] == pytest.approx(np.log(8), abs=0.3)     # a fresh head: uniform
+    assert np.mean(losses[-10:]) < 0.9 * losses[0]
+    assert float(steps[0]["next_goal_accuracy"]) < 0.5
+    assert float(steps[-1]["next_goal_accuracy"]) == 1.0
+
+
+def test_the_masked_cross_entropy_is_the_mean_over_all_steps_of_the_known_ones():
+    rng = np.random.default_rng(1)
+    logits = rng.standard_normal((4, 3, 8)).astype(np.float32)
+    labels = rng.integers(0, 8, size=(4, 3)).astype(np.int32)
+    mask = rng.random((4, 3)) < 0.5
+    labels[~mask] = -1
+    log_p = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+    expected = sum(-log_p[t, b, labels[t, b]] for t, b in zip(*np.nonzero(mask))) / 12
+    assert float(losses.masked_cross_entropy(logits, labels, mask)) == pytest.approx(
+        expected, rel=1e-5)
+    right = (np.argmax(logits, -1) == labels)[mask].mean()
+    assert float(losses.masked_accuracy(logits, labels, mask)) == pytest.approx(right)
+    assert float(losses.masked_cross_entropy(logits, labels, np.zeros((4, 3), bool))) == 0.0
 
 
 def test_a_warm_start_adds_the_head_to_a_checkpoint_without_one(make_smoke_checkpoint, tmp_path):
