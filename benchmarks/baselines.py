@@ -555,8 +555,27 @@ def evaluate(stage: str, model, settings: Mapping[str, Any], eval_worlds: int,
             r = metrics.measure_ct(make_actor, TASK, seeds=seeds, task_kwargs=kwargs)
             out[mode] = {"a_full": r.full, "expert": r.expert, "a_full_over_e": r.full / r.expert,
                          "ct": r.ct, "ct_std": r.ct_std, "solo": r.solo, "half": r.half,
-                         "retention": r.retention if np.isfinite(r.retention) else None}
+                         "retention": r.retention if np.isfinite(r.retention) else None,
+                         "delta_mem": delta_mem(make_actor, eval_worlds)}
     return out
+
+
+def delta_mem(make_actor, worlds: int) -> dict:
+    """eval.memory's Delta_mem for an Acme-style actor factory, in the first `worlds` of
+    its worlds (seeds from 9e8 + 700000, as `python -m eval memory` plays them): the score
+    over steps 451-1800 with the expert shown for the first 450 steps, minus the same
+    world's over the same steps with it never there, ± the paired standard error."""
+    from eval import memory
+    from goalcycle_suite import metrics
+    config = memory.MemoryConfig(worlds=worlds)
+    seeds = memory.world_seeds(config, HELD_OUT_SEED_MIN)
+    # Never shown, scored from the same step: the "full" dropout with the same switch.
+    never = {**config.kwargs("never_shown"), "dropout_step": config.switch_step}
+    shown = [metrics.run_episode(make_actor, config.task, s, config.kwargs("shown")).focal_after
+             for s in seeds]
+    alone = [metrics.run_episode(make_actor, config.task, s, never).focal_after for s in seeds]
+    return {**memory.paired_difference(shown, alone), "seeds": [seeds[0], seeds[-1]],
+            "shown_after": float(np.mean(shown)), "never_shown_after": float(np.mean(alone))}
 
 
 # ---- MEDAL's figures, the table, the JSON ------------------------------------------
@@ -577,6 +596,14 @@ def medal_figures(medal_dir: str) -> dict:
                                        "source": path, **{k: r[k] for k in (
                                            "agent_score", "bot_score", "a_full", "expert",
                                            "a_full_over_e") if k in r}}
+    memory_path = os.path.join(medal_dir, "b", "memory", "memory.json")
+    if "b" in out and os.path.exists(memory_path):   # python -m eval memory on ladder (b)
+        with open(memory_path) as f:
+            numbers = json.load(f)
+        cells = {mode: next(v["delta_mem"] for v in numbers["measurements"].values()
+                            if v["mode"] == mode) for mode in ("sampled", "mean")}
+        out["b"].update(delta_mem=cells["sampled"], delta_mem_mean_action=cells["mean"],
+                        delta_mem_worlds=len(numbers["seeds"]), delta_mem_source=memory_path)
     ct_path = os.path.join(medal_dir, "b", "ct.json")
     if "b" in out and os.path.exists(ct_path):
         with open(ct_path) as f:
@@ -621,6 +648,15 @@ def medal_text(stage: str, r: Mapping[str, Any]) -> str:
     return text
 
 
+def _delta_mem_text(sampled, mean_action, worlds) -> str:
+    """Delta_mem ± SE sampling actions (mean action in brackets), or "not measured"."""
+    if sampled is None:
+        return "not measured"
+    cell = lambda d: f"{d['mean']:+.1f} ± {_f(d['se'], 1)}"
+    text = cell(sampled) + (f" ({cell(mean_action)})" if mean_action is not None else "")
+    return f"{text}, {worlds} worlds"
+
+
 def markdown_table(results: Sequence[Mapping[str, Any]], medal: Mapping[str, Mapping[str, Any]]) -> str:
     """The table of docs/training.md: MEDAL's ladder row, then each baseline, per stage."""
     lines = ["| stage | agent | figure: sampling (mean action) | environment steps | "
@@ -633,13 +669,19 @@ def markdown_table(results: Sequence[Mapping[str, Any]], medal: Mapping[str, Map
         if stage in medal:
             m = medal[stage]
             rate = m["env_steps"] / (m["wall_hours"] * 3600.0)
+            memory = (_delta_mem_text(m.get("delta_mem"), m.get("delta_mem_mean_action"),
+                                      m.get("delta_mem_worlds")) if stage == "b" else "–")
             lines.append(f"| {label} | MEDAL (ladder) | {medal_text(stage, m)} | "
                          f"{m['env_steps'] / 1e6:.2f} M | {m['wall_hours']:.2f} h | {rate:,.0f} | "
-                         "pending |")
+                         f"{memory} |")
         for r in rows:
+            f = r["figures"]
+            memory = (_delta_mem_text(f["sampled"].get("delta_mem"),
+                                      f["mean_action"].get("delta_mem"), f["eval_worlds"])
+                      if stage == "b" else "–")
             lines.append(f"| {label} | sbx {r['algo'].upper()} (k={r['frame_stack']}) | "
-                         f"{figure_text(stage, r['figures'])} | {r['env_steps'] / 1e6:.2f} M | "
-                         f"{r['wall_hours']:.2f} h | {r['steps_per_second']:,.0f} | pending |")
+                         f"{figure_text(stage, f)} | {r['env_steps'] / 1e6:.2f} M | "
+                         f"{r['wall_hours']:.2f} h | {r['steps_per_second']:,.0f} | {memory} |")
     return "\n".join(lines)
 
 
@@ -770,7 +812,7 @@ def main(argv=None) -> int:
                   argv if argv is not None else sys.argv[1:]),
               "machine": {"cpus": os.cpu_count(), "load_average": list(os.getloadavg()),
                           "platform": platform.platform()},
-              "versions": versions(), "delta_mem": "pending (eval/memory.py)",
+              "versions": versions(),
               "results": results, "medal": medal}
     write_json(args.out, report)
     print(markdown_table(results, medal))

@@ -294,13 +294,43 @@ def test_the_table_puts_medal_beside_each_baseline(bl, tmp_path):
     table = bl.markdown_table([a, b], medal).splitlines()
     assert table[0].startswith("| stage | agent |") and len(table) == 2 + 4
     assert table[2] == ("| (a) solo navigation | MEDAL (ladder) | score 15.4 vs the bot's 38.4, "
-                        "16 worlds | 1.50 M | 0.50 h | 833 | pending |")
+                        "16 worlds | 1.50 M | 0.50 h | 833 | – |")
     assert "sbx PPO (k=4) | score 2.2 (1.0) vs the bot's 40.0, 4 worlds | 0.02 M" in table[3]
     assert "MEDAL (ladder) | A_full / E 0.88; CT 0.56 ± 0.15 (0.63 ± 0.09), 16 worlds" in table[4]
     assert ("sbx SAC (k=4) | A_full / E 0.10 (0.20); CT 0.05 ± 0.02 (0.07 ± 0.01), "
-            "retention n/a, 4 worlds | 3.00 M | 2.00 h | 417 |") in table[5]
+            "retention n/a, 4 worlds | 3.00 M | 2.00 h | 417 | not measured |") in table[5]
+    assert table[4].endswith("| not measured |")    # no memory.json for MEDAL's (b)
+    # With Delta_mem measured: the baseline's from its figures, MEDAL's from eval memory.
+    b["figures"]["sampled"]["delta_mem"] = {"mean": -0.25, "se": 0.5, "n": 4}
+    b["figures"]["mean_action"]["delta_mem"] = {"mean": 0.5, "se": 0.75, "n": 4}
+    (tmp_path / "b" / "memory").mkdir()
+    (tmp_path / "b" / "memory" / "memory.json").write_text(json.dumps({
+        "seeds": list(range(48)), "measurements": {
+            "agent, sampled actions": {"mode": "sampled", "delta_mem": {"mean": -0.2, "se": 0.5}},
+            "agent, mean action": {"mode": "mean", "delta_mem": {"mean": -0.6, "se": 0.5}},
+            "follower": {"mode": "reference", "delta_mem": {"mean": 0.2, "se": 0.1}}}}))
+    table = bl.markdown_table([a, b], bl.medal_figures(str(tmp_path))).splitlines()
+    assert table[4].endswith("| -0.2 ± 0.5 (-0.6 ± 0.5), 48 worlds |")
+    assert table[5].endswith("| -0.2 ± 0.5 (+0.5 ± 0.8), 4 worlds |")
+    assert table[3].endswith("| – |")                 # stage (a) has no expert to remember
     # A stage nobody ran has no rows, MEDAL's included.
     assert len(bl.markdown_table([a], medal).splitlines()) == 4
+
+
+def test_delta_mem_of_an_actor_factory_is_eval_memorys_in_the_same_worlds(bl):
+    from eval import memory
+    from eval.policies import factory
+    from eval.report import reference_spec
+    spec = reference_spec("remember")
+    got = bl.delta_mem(factory(spec), worlds=2)
+    config = memory.MemoryConfig(worlds=2)
+    seeds = memory.world_seeds(config, HELD_OUT_SEED_MIN)
+    after = {c: [memory.play_world(spec, "reference", config, s, c)["after"] for s in seeds]
+             for c in ("shown", "never_shown")}
+    expected = memory.paired_difference(after["shown"], after["never_shown"])
+    assert got["seeds"] == [seeds[0], seeds[-1]] and got["n"] == 2
+    assert got["mean"] == pytest.approx(expected["mean"]) and got["se"] == pytest.approx(expected["se"])
+    assert got["mean"] > 10          # follow-and-remember keeps the cycle
 
 
 def test_the_json_is_strict_and_replaced_whole(bl, tmp_path):
