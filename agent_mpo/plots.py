@@ -205,7 +205,15 @@ DIAGNOSTIC_PANELS = (
     ("gradient norm per loss",
      ("grad_norm/policy", "grad_norm/critic", "grad_norm/attention"), True),
     ("exploration", ("action_spread", "weights_ess_frac"), False),
+    # The next-goal head (a PRIVILEGED target): with the colour target its accuracy is a
+    # direct reading of what the belief keeps of the order.
+    ("next-goal head: accuracy, share known", ("next_goal_accuracy", "next_goal_known"), False),
 )
+
+
+def diagnostic_panels(rows: list[dict]) -> list[tuple]:
+    """The DIAGNOSTIC_PANELS that the log rows have something for."""
+    return [p for p in DIAGNOSTIC_PANELS if any(k in r for r in rows for k in p[1])]
 
 
 def plot_diagnostics(logdir: str, out_png: str | None = None) -> str:
@@ -215,7 +223,7 @@ def plot_diagnostics(logdir: str, out_png: str | None = None) -> str:
     import matplotlib.pyplot as plt
 
     rows, changes, warm_start = read_history(logdir)
-    panels = [p for p in DIAGNOSTIC_PANELS if any(k in r for r in rows for k in p[1])]
+    panels = diagnostic_panels(rows)
     if not panels:
         raise ValueError(f"{logdir}/log.jsonl records no learning-signal diagnostics")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)

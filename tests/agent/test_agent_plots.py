@@ -33,6 +33,14 @@ def test_plot_diagnostics_draws_the_learning_signal_and_refuses_a_log_without_it
         plots.plot_diagnostics(str(bare))
 
 
+def test_the_next_goal_heads_panel_is_drawn_only_for_a_run_with_the_head():
+    plain = [{"env_steps": 0, "q_spread": 0.01, "td_error": 0.1}]
+    head = [{**plain[0], "next_goal_accuracy": 0.4, "next_goal_known": 0.7}]
+    title = "next-goal head: accuracy, share known"
+    assert title not in [p[0] for p in plots.diagnostic_panels(plain)]
+    assert [p[0] for p in plots.diagnostic_panels(head)][-1] == title
+
+
 def test_training_phases_follow_the_training_ct():
     ct = [float("nan"), 0.1, 0.3, 0.6, 0.7, 0.9, 0.95, 0.4, 0.2]
     rows = [{"env_steps": 10 * i, "training_ct": v} for i, v in enumerate(ct)]
