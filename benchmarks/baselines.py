@@ -600,7 +600,7 @@ def medal_figures(medal_dir: str) -> dict:
     if "b" in out and os.path.exists(memory_path):   # python -m eval memory on ladder (b)
         with open(memory_path) as f:
             numbers = json.load(f)
-        cells = {mode: next(v["delta_mem"] for v in numbers["measurements"].values()
+        cells = {mode: next(v["summary"]["delta_mem"] for v in numbers["measurements"].values()
                             if v["mode"] == mode) for mode in ("sampled", "mean")}
         out["b"].update(delta_mem=cells["sampled"], delta_mem_mean_action=cells["mean"],
                         delta_mem_worlds=len(numbers["seeds"]), delta_mem_source=memory_path)

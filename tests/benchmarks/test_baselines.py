@@ -239,6 +239,8 @@ def test_the_steps_default_to_medals_ladder_stages(bl):
     args, _ = bl.parse_args(["--medal-dir", str(REPO / "results" / "ladder")])
     assert args.steps is None and args.stages == ["a", "b"] and args.algos == ["ppo", "sac"]
     assert bl.default_steps(medal, "a") == 1_500_000 and bl.default_steps(medal, "b") == 3_000_000
+    assert medal["b"]["delta_mem_worlds"] == 48      # results/ladder/b/memory/memory.json
+    assert medal["b"]["delta_mem"]["mean"] == pytest.approx(-0.7083, abs=1e-3)
     with pytest.raises(ValueError, match="pass --steps"):
         bl.default_steps({}, "a")
 
@@ -306,9 +308,12 @@ def test_the_table_puts_medal_beside_each_baseline(bl, tmp_path):
     (tmp_path / "b" / "memory").mkdir()
     (tmp_path / "b" / "memory" / "memory.json").write_text(json.dumps({
         "seeds": list(range(48)), "measurements": {
-            "agent, sampled actions": {"mode": "sampled", "delta_mem": {"mean": -0.2, "se": 0.5}},
-            "agent, mean action": {"mode": "mean", "delta_mem": {"mean": -0.6, "se": 0.5}},
-            "follower": {"mode": "reference", "delta_mem": {"mean": 0.2, "se": 0.1}}}}))
+            "agent, sampled actions": {"mode": "sampled",
+                                       "summary": {"delta_mem": {"mean": -0.2, "se": 0.5}}},
+            "agent, mean action": {"mode": "mean",
+                                   "summary": {"delta_mem": {"mean": -0.6, "se": 0.5}}},
+            "follower": {"mode": "reference",
+                         "summary": {"delta_mem": {"mean": 0.2, "se": 0.1}}}}}))
     table = bl.markdown_table([a, b], bl.medal_figures(str(tmp_path))).splitlines()
     assert table[4].endswith("| -0.2 ± 0.5 (-0.6 ± 0.5), 48 worlds |")
     assert table[5].endswith("| -0.2 ± 0.5 (+0.5 ± 0.8), 4 worlds |")
