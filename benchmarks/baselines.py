@@ -596,14 +596,15 @@ def medal_figures(medal_dir: str) -> dict:
                                        "source": path, **{k: r[k] for k in (
                                            "agent_score", "bot_score", "a_full", "expert",
                                            "a_full_over_e") if k in r}}
-    memory_path = os.path.join(medal_dir, "b", "memory", "memory.json")
-    if "b" in out and os.path.exists(memory_path):   # python -m eval memory on ladder (b)
-        with open(memory_path) as f:
-            numbers = json.load(f)
-        cells = {mode: next(v["summary"]["delta_mem"] for v in numbers["measurements"].values()
-                            if v["mode"] == mode) for mode in ("sampled", "mean")}
-        out["b"].update(delta_mem=cells["sampled"], delta_mem_mean_action=cells["mean"],
-                        delta_mem_worlds=len(numbers["seeds"]), delta_mem_source=memory_path)
+    from agent_mpo.shipped import memory_summary
+    memory = memory_summary(os.path.join(medal_dir, "b")) if "b" in out else None
+    if memory is not None:   # python -m eval memory on ladder (b)
+        cells = {mode: {"mean": memory[mode]["delta_mem"], "se": memory[mode]["se"]}
+                 for mode in ("sampled_actions", "mean_action")}
+        out["b"].update(delta_mem=cells["sampled_actions"],
+                        delta_mem_mean_action=cells["mean_action"],
+                        delta_mem_worlds=memory["sampled_actions"]["worlds"],
+                        delta_mem_source=os.path.join(medal_dir, "b", memory["file"]))
     ct_path = os.path.join(medal_dir, "b", "ct.json")
     if "b" in out and os.path.exists(ct_path):
         with open(ct_path) as f:

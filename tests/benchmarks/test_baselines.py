@@ -308,12 +308,14 @@ def test_the_table_puts_medal_beside_each_baseline(bl, tmp_path):
     (tmp_path / "b" / "memory").mkdir()
     (tmp_path / "b" / "memory" / "memory.json").write_text(json.dumps({
         "seeds": list(range(48)), "measurements": {
-            "agent, sampled actions": {"mode": "sampled",
-                                       "summary": {"delta_mem": {"mean": -0.2, "se": 0.5}}},
-            "agent, mean action": {"mode": "mean",
-                                   "summary": {"delta_mem": {"mean": -0.6, "se": 0.5}}},
-            "follower": {"mode": "reference",
-                         "summary": {"delta_mem": {"mean": 0.2, "se": 0.1}}}}}))
+            "agent, sampled actions": {"mode": "sampled", "policy": {"kind": "checkpoint"},
+                                       "summary": {"delta_mem": {"mean": -0.2, "se": 0.5},
+                                                   "n": 48}},
+            "agent, mean action": {"mode": "mean", "policy": {"kind": "checkpoint"},
+                                   "summary": {"delta_mem": {"mean": -0.6, "se": 0.5},
+                                               "n": 48}},
+            "follower": {"mode": "reference", "policy": {"kind": "reference"},
+                         "summary": {"delta_mem": {"mean": 0.2, "se": 0.1}, "n": 48}}}}))
     table = bl.markdown_table([a, b], bl.medal_figures(str(tmp_path))).splitlines()
     assert table[4].endswith("| -0.2 ± 0.5 (-0.6 ± 0.5), 48 worlds |")
     assert table[5].endswith("| -0.2 ± 0.5 (+0.5 ± 0.8), 4 worlds |")
