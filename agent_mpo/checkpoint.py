@@ -50,9 +50,10 @@ def _digest(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-# Heads a configuration may add to its source's networks (config.next_goal_weight):
-# a warm start takes their parameters and optimiser moments from a fresh state.
-ADDED_HEADS = ("['next_goal']",)
+# Heads a configuration may add to its source's networks (config.next_goal_weight,
+# config.recent_goals_weight): a warm start takes their parameters and optimiser moments
+# from a fresh state.
+ADDED_HEADS = ("['next_goal']", "['recent_goals']")
 
 
 def _unflatten(template, arrays: dict[str, np.ndarray], path: str, fresh=None):

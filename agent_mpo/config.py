@@ -124,6 +124,12 @@ class MPOConfig:
     next_goal_weight: float = 0.0
     next_goal_scale: float = 16.0   # metres
     next_goal_target: str = "position"
+    # The recent-goals head: beside them, an MLP of the belief classifying the colours of
+    # the player's own last 3 goal entries (most recent first; a slot is masked until
+    # that entry is made), cross-entropy weighted recent_goals_weight. Nothing hidden is
+    # in that target (the agent saw those entries), but it is read from the game's state:
+    # a training target only. In 4-goal games those 3 colours name the goal that pays next.
+    recent_goals_weight: float = 0.0
     # Potential-based shaping towards the nearest goal that pays, once no co-player is
     # visible: F = k (gamma phi(s') - phi(s)), phi = -(that distance), k = shaping_scale
     # per metre until env step shaping_fade_start, then linearly to 0 at shaping_fade_end
@@ -167,7 +173,7 @@ class MPOConfig:
         if self.action_penalty_epsilon < 0 or self.action_penalty_bound <= 0:
             raise ValueError(f"action_penalty_epsilon={self.action_penalty_epsilon!r} must be "
                              f">= 0 and action_penalty_bound={self.action_penalty_bound!r} > 0")
-        for name in ("next_goal_weight", "shaping_scale"):
+        for name in ("next_goal_weight", "shaping_scale", "recent_goals_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0 (0: off)")
         if self.next_goal_target not in NEXT_GOAL_TARGETS:
@@ -246,8 +252,9 @@ class MPOConfig:
 
     @property
     def privileged_goal_signals(self) -> bool:
-        """Whether training reads the game's hidden order (the next-goal head or shaping)."""
-        return self.next_goal_weight > 0 or self.shaping_scale > 0
+        """Whether training reads the goal readings of the game's state (wrappers.GoalSensor:
+        the next-goal head, shaping, the recent-goals head)."""
+        return self.next_goal_weight > 0 or self.shaping_scale > 0 or self.recent_goals_weight > 0
 
     @property
     def decision_discount(self) -> float:

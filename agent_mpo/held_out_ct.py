@@ -2,6 +2,7 @@
 
     python -m agent_mpo.held_out_ct LOGDIR [--seeds 8] [--first-seed 900000000] [--out FILE]
                                            [--task TASK] [--set task.NAME=VALUE ...]
+                                           [--dropout half|probabilistic]
 
 Loads the newest good checkpoint in LOGDIR (or the checkpoint file, or the exported agent:
 agent_mpo.export, its file or a folder holding it) and runs
@@ -15,9 +16,14 @@ the half episode's switch, the retention (goalcycle_suite.metrics.CTResult.reten
 much of the expert's gain the agent keeps once the expert has gone), the checkpoint's
 environment steps, whether this is the run's own setting (not a transfer test) and the
 command, and prints one line per mode. `python -m agent_mpo.plots` draws a run's
-own-setting results (its ct.json and held_out/*.json) beside its training CT. For the
-paper's full evaluation (probe tasks, recall, fidelity)
-use `python -m eval`.
+own-setting results (its ct.json and held_out/*.json) beside its training CT.
+
+`--dropout probabilistic` measures CT in the paper's probabilistic setting instead (the
+third episode's expert flips between visible and hidden at every step with the task's
+`dropout_probability`, 20/1800 unless --set changes it: measure_ct's `dropout`), written
+to LOGDIR/ct_probabilistic.json by default; it is not the training CT metric, so its file
+is never an own-setting one, and it has no retention (the expert is never gone for good).
+For the paper's full evaluation (probe tasks, recall, fidelity) use `python -m eval`.
 """
 
 from __future__ import annotations
@@ -63,12 +69,14 @@ def evaluation_setting(path: str, task: str | None = None, task_settings: Sequen
 
 
 def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED,
-                task: str | None = None, task_settings: Sequence[str] = ()) -> dict:
+                task: str | None = None, task_settings: Sequence[str] = (),
+                dropout: str = "half") -> dict:
     """{"sampled_actions": ..., "mean_action": ..., "seeds", "checkpoint", "env_steps",
-    "task", "task_kwargs", "own_setting"}: measure_ct's results for the newest good
-    checkpoint at `path` (trained for `env_steps`) in `evaluation_setting(path, task,
-    task_settings)`; `own_setting` is false for a transfer test (`task` or
-    `task_settings` given)."""
+    "task", "task_kwargs", "dropout", "own_setting"}: measure_ct's results for the newest
+    good checkpoint at `path` (trained for `env_steps`) in `evaluation_setting(path, task,
+    task_settings)`, the third episode's expert following `dropout` (measure_ct's);
+    `own_setting` is false for a transfer test (`task` or `task_settings` given) and for
+    the probabilistic setting."""
     from agent_mpo import actor_factory
     from goalcycle_suite import metrics
 
@@ -76,7 +84,12 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
         raise ValueError(f"seeds={seeds!r} must be >= 1")
     if first_seed < 0:
         raise ValueError(f"first_seed={first_seed!r} must be >= 0")
-    own_setting = task is None and not task_settings  # not a transfer test
+    if dropout not in metrics.CT_DROPOUTS:
+        raise ValueError(f"dropout={dropout!r}: CT's third episode is one of "
+                         f"{metrics.CT_DROPOUTS}")
+    # Own setting: the training CT metric on the run's worlds (what agent_mpo.plots and
+    # the shipped index read), not a transfer test.
+    own_setting = task is None and not task_settings and dropout == "half"
     checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings)
     world_seeds = range(first_seed, first_seed + seeds)
     from agent_mpo import export
@@ -86,15 +99,18 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     out = {"checkpoint": meta["source"] or os.path.basename(checkpoint_file),
            **({"agent": os.path.basename(checkpoint_file)} if meta["export"] else {}),
            "env_steps": counters["env_steps"], "task": task, "task_kwargs": task_kwargs,
-           "own_setting": own_setting,  # what agent_mpo.plots draws
+           "dropout": dropout, "own_setting": own_setting,  # what agent_mpo.plots draws
            "seeds": [first_seed, first_seed + seeds - 1]}
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
-                                    task, seeds=world_seeds, task_kwargs=task_kwargs)
+                                    task, seeds=world_seeds, task_kwargs=task_kwargs,
+                                    dropout=dropout)
+        retention = result.retention if dropout == "half" else float("nan")
         out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
                      "full": result.full, "solo": result.solo, "half": result.half,
-                     # JSON has no NaN: null where the expert gained nothing after the switch
-                     "retention": result.retention if np.isfinite(result.retention) else None,
+                     # JSON has no NaN: null where the expert gained nothing after the
+                     # switch, and in the probabilistic setting (the expert never leaves)
+                     "retention": retention if np.isfinite(retention) else None,
                      "full_after": result.full_after, "solo_after": result.solo_after,
                      "half_after": result.half_after,
                      "per_seed": [dataclasses.asdict(s) for s in result.per_seed]}
@@ -117,6 +133,11 @@ def main(argv=None) -> int:
                         metavar="task.NAME=VALUE",
                         help="changes one of the run's task parameters for the evaluation "
                              "(repeatable; e.g. --set task.world_size=20)")
+    parser.add_argument("--dropout", default="half", choices=["half", "probabilistic"],
+                        help="the third episode's expert: gone after the half (the paper's "
+                             "CT, default) or flipping with task.dropout_probability (the "
+                             "paper's probabilistic setting; default file "
+                             "ct_probabilistic.json)")
     args = parser.parse_args(argv)
     from agent_mpo.process_settings import limit_blas_threads
     limit_blas_threads()  # this process acts one observation at a time
@@ -129,22 +150,28 @@ def main(argv=None) -> int:
     except (ValueError, TypeError) as error:  # a bad --task or --set
         parser.error(str(error))
     result = held_out_ct(args.path, args.seeds, args.first_seed, args.task,
-                         args.task_settings)
+                         args.task_settings, args.dropout)
     result["command"] = "python -m agent_mpo.held_out_ct " + " ".join(
         argv if argv is not None else sys.argv[1:])
     directory = args.path if os.path.isdir(args.path) else os.path.dirname(args.path)
-    out = args.out or os.path.join(directory, "ct.json")
+    out = args.out or os.path.join(directory, "ct.json" if args.dropout == "half"
+                                   else "ct_probabilistic.json")
     tmp = out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(result, f, indent=1)
     os.replace(tmp, out)  # a crash leaves the previous file whole
     for mode in ("sampled_actions", "mean_action"):
         r = result[mode]
-        print(f"{mode}: CT {r['ct']:.3f} +- {r['ct_std']:.3f} (E {r['expert']:.1f}, "
-              f"A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, A_half {r['half']:.2f}); "
-              f"after the half switch A_full {r['full_after']:.2f}, A_solo "
-              f"{r['solo_after']:.2f}, A_half {r['half_after']:.2f}: retention "
-              f"{float('nan') if r['retention'] is None else r['retention']:.2f}")
+        if args.dropout == "half":
+            print(f"{mode}: CT {r['ct']:.3f} +- {r['ct_std']:.3f} (E {r['expert']:.1f}, "
+                  f"A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, A_half {r['half']:.2f}); "
+                  f"after the half switch A_full {r['full_after']:.2f}, A_solo "
+                  f"{r['solo_after']:.2f}, A_half {r['half_after']:.2f}: retention "
+                  f"{float('nan') if r['retention'] is None else r['retention']:.2f}")
+        else:
+            print(f"{mode}: CT (probabilistic) {r['ct']:.3f} +- {r['ct_std']:.3f} "
+                  f"(E {r['expert']:.1f}, A_full {r['full']:.2f}, A_solo {r['solo']:.2f}, "
+                  f"A_probabilistic {r['half']:.2f})")
     print(out)
     return 0
 

@@ -11,7 +11,9 @@ One `step()` samples a batch of sequences and runs one jit-compiled update:
   5. the attention loss: L1 between the attention head's prediction and the AVATAR
      reading / attention_scale, masked where no co-player is visible, weight 10 (and,
      with config.next_goal_weight > 0, the same loss for the next-goal head's
-     prediction of the PRIVILEGED next goal, masked until its direction is fixed);
+     prediction of the PRIVILEGED next goal, masked until its direction is fixed; with
+     config.recent_goals_weight > 0, a masked cross-entropy for the recent-goals head's
+     colours of the player's own last 3 entries);
   6. every `target_update_period` steps the target networks take the online weights.
 `make_loss` arranges the computation for speed (flattened heads, the fused LSTM unroll,
 the chunked N-sample critic, no backward pass through the target networks); the plain
@@ -167,6 +169,21 @@ def make_loss(networks: Networks):
             w_next_goal = loss_weights[3] if len(loss_weights) > 3 else 1.0
             total = total + w_next_goal * config.next_goal_weight * next_goal
             extra["next_goal_loss"] = next_goal
+        if config.recent_goals_weight > 0:
+            # The colours of the player's own last entries (read from the game's state):
+            # every (step, slot) is one masked classification, a slot known once entered;
+            # summed over the K slots, so each weighs as the colour target's one does.
+            logits = unflat(networks.recent_goals(params, beliefs))        # (T, B, K, C)
+            labels = batch["recent_goal_colours"]                           # (T, B, K)
+            t_, b_, k_ = labels.shape
+            logits = logits.reshape(t_, b_ * k_, logits.shape[-1])
+            labels = labels.reshape(t_, b_ * k_)
+            made = labels >= 0
+            recent = k_ * losses.masked_cross_entropy(logits, labels, made)
+            w_recent = loss_weights[4] if len(loss_weights) > 4 else 1.0
+            total = total + w_recent * config.recent_goals_weight * recent
+            extra["recent_goals_loss"] = recent
+            extra["recent_goals_accuracy"] = losses.masked_accuracy(logits, labels, made)
         metrics = {"critic_loss": critic_loss, "policy_loss": policy_loss,
                    "attention_loss": attention, **extra, "q_mean": q_online.mean(),
                    "target_mean": targets.mean(), **mpo_stats,
@@ -209,10 +226,14 @@ def make_gradient_norms(networks: Networks):
     def norms(state: TrainingState, batch, carry):
         _, key = jax.random.split(state.key)
         out = {}
-        losses_alone = [("policy", (1.0, 0.0, 0.0, 0.0)), ("critic", (0.0, 1.0, 0.0, 0.0)),
-                        ("attention", (0.0, 0.0, 1.0, 0.0))]
+        # Weights (policy, critic, attention, next goal, recent goals): one loss at a time.
+        losses_alone = [("policy", (1.0, 0.0, 0.0, 0.0, 0.0)),
+                        ("critic", (0.0, 1.0, 0.0, 0.0, 0.0)),
+                        ("attention", (0.0, 0.0, 1.0, 0.0, 0.0))]
         if networks.config.next_goal_weight > 0:
-            losses_alone.append(("next_goal", (0.0, 0.0, 0.0, 1.0)))
+            losses_alone.append(("next_goal", (0.0, 0.0, 0.0, 1.0, 0.0)))
+        if networks.config.recent_goals_weight > 0:
+            losses_alone.append(("recent_goals", (0.0, 0.0, 0.0, 0.0, 1.0)))
         for name, weights in losses_alone:
             (g_actor, g_critic), _ = grad_fn(_actor_part(state.params), state.params["critic"],
                                              state.duals, state.target_params, batch, carry,

@@ -12,7 +12,8 @@ parameters a plain tree, which the target networks, the optimisers' partition an
 checkpoints all use as is. Parameter tree: {"torso", "policy", "critic", "attention"},
 and "next_goal" with config.next_goal_weight > 0 (belief --> MLP 32, 64 --> the next
 goal's egocentric position / next_goal_scale, or logits over its colour: a PRIVILEGED
-target, never an input).
+target, never an input), and "recent_goals" with config.recent_goals_weight > 0 (belief
+--> MLP 32, 64 --> 3 x 8 logits over the colours of the player's own last 3 goal entries).
 The paper's critic optimiser is "applied only to the critic network" and its actor
 optimiser to "policy, encoder, RNN and attention loss networks": the critic's loss also
 trains the shared encoder and LSTM, with the actor's optimiser. (Cutting that gradient
@@ -285,6 +286,23 @@ class NextGoalHead(nn.Module):
         return nn.Dense(outputs)(x)
 
 
+class RecentGoalsHead(nn.Module):
+    """belief -> logits (..., RECENT_GOALS, len(GOAL_PALETTE)) over the colours of the
+    player's own last goal entries, most recent first (config.recent_goals_weight > 0
+    only; a training target read from the game's state, never an input)."""
+
+    config: MPOConfig
+
+    @nn.compact
+    def __call__(self, belief):
+        from goalcycle_suite.wrappers import RECENT_GOALS
+        x = belief
+        for size in self.config.attention_sizes:
+            x = nn.relu(nn.Dense(size)(x))
+        logits = nn.Dense(RECENT_GOALS * len(GOAL_PALETTE))(x)
+        return logits.reshape(logits.shape[:-1] + (RECENT_GOALS, len(GOAL_PALETTE)))
+
+
 @dataclasses.dataclass(frozen=True)
 class Networks:
     """The agent's functions; every one is pure in `params`."""
@@ -314,6 +332,9 @@ class Networks:
             # Its own key, folded from the first: the other heads start as without it.
             params["next_goal"] = NextGoalHead(c).init(jax.random.fold_in(key, 0x6E67),
                                                        belief)["params"]
+        if c.recent_goals_weight > 0:
+            params["recent_goals"] = RecentGoalsHead(c).init(
+                jax.random.fold_in(key, 0x7267), belief)["params"]
         return params
 
     def initial_state(self, batch: int) -> Carry:
@@ -387,6 +408,9 @@ class Networks:
 
     def next_goal(self, params: Params, belief):
         return NextGoalHead(self.config).apply({"params": params["next_goal"]}, belief)
+
+    def recent_goals(self, params: Params, belief):
+        return RecentGoalsHead(self.config).apply({"params": params["recent_goals"]}, belief)
 
     def attention(self, params: Params, belief, embedded_action):
         return AttentionHead(self.config).apply({"params": params["attention"]}, belief,

@@ -208,6 +208,8 @@ DIAGNOSTIC_PANELS = (
     # The next-goal head (a PRIVILEGED target): with the colour target its accuracy is a
     # direct reading of what the belief keeps of the order.
     ("next-goal head: accuracy, share known", ("next_goal_accuracy", "next_goal_known"), False),
+    # The recent-goals head: how much of its own last 3 entries the belief keeps.
+    ("recent-goals head: accuracy over entries made", ("recent_goals_accuracy",), False),
 )
 
 

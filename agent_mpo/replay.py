@@ -29,6 +29,8 @@ FIELDS = {
     "next_goal": ((3,), np.float32),
     "next_goal_known": ((), np.float32),
     "next_goal_colour": ((), np.int32),    # its palette index (-1: not fixed)
+    # The colours of the player's own last 3 entries (wrappers.GoalSensor; -1: none yet).
+    "recent_goal_colours": ((3,), np.int32),
     "is_first": ((), np.bool_),
     "action": ((5,), np.float32),          # the pre-tanh Gaussian sample u
     "behaviour_log_prob": ((), np.float32),
@@ -39,6 +41,7 @@ FIELDS = {
 
 
 _NO_NEXT_GOAL = np.zeros(3, np.float32)
+_NO_RECENT_GOALS = np.full(3, -1, np.int32)
 
 
 class SequenceReplay:
@@ -106,6 +109,7 @@ class SequenceAdder:
             "next_goal": observation.get("next_goal", _NO_NEXT_GOAL),
             "next_goal_known": observation.get("next_goal_known", 0.0),
             "next_goal_colour": observation.get("next_goal_colour", -1),
+            "recent_goal_colours": observation.get("recent_goal_colours", _NO_RECENT_GOALS),
             "is_first": is_first, "action": action, "behaviour_log_prob": behaviour_log_prob,
             "reward": reward, "discount": discount, "acted": acted})
         self._states.append(state)

@@ -155,6 +155,23 @@ def training_hours(rows: list[dict], upto: int | None = None) -> float:
     return max(seconds, default=0.0) / 3600.0
 
 
+def probabilistic_ct(folder: str, env_steps: int) -> dict[str, Any] | None:
+    """CT in the paper's probabilistic setting per acting mode (held_out_ct --dropout
+    probabilistic: ct_probabilistic.json in the run folder), with the flip probability;
+    None when none measured the parameters at `env_steps`."""
+    path = os.path.join(folder, "ct_probabilistic.json")
+    if not os.path.isfile(path):
+        return None
+    result = _read_json(path)
+    if result.get("dropout") != "probabilistic" or result.get("env_steps") != env_steps:
+        return None
+    out = {"file": "ct_probabilistic.json",
+           "dropout_probability": result["task_kwargs"]["dropout_probability"]}
+    for mode in MODES:
+        out[mode] = ct_summary({int(r["seed"]): r for r in result[mode]["per_seed"]})
+    return out
+
+
 def memory_summary(folder: str) -> dict[str, Any] | None:
     """Delta_mem (mean, paired SE, worlds) per acting mode from eval memory's
     memory/memory.json in the run folder; None when there is none."""
@@ -184,6 +201,10 @@ def privileged(config) -> list[str]:
         out.append(f"the goal that pays next (wrappers.GoalSensor) as the next-goal head's "
                    f"target, its {config.next_goal_target} (next_goal_weight "
                    f"{config.next_goal_weight:g})")
+    if config.recent_goals_weight > 0:
+        out.append(f"the colours of its own last 3 goal entries (wrappers.GoalSensor, read "
+                   f"from the game's state; the agent saw them) as the recent-goals head's "
+                   f"target (recent_goals_weight {config.recent_goals_weight:g})")
     if config.shaping_scale > 0:
         out.append(f"potential-based shaping towards the goal that pays next once the expert "
                    f"is gone, in the stored return only (shaping_scale {config.shaping_scale:g})")
@@ -245,7 +266,8 @@ def build_entry(item: dict[str, Any], results: str | None = None) -> dict[str, A
         "env_steps": env_steps, "stage_env_steps": env_steps - start,
         "hours": round(total - parent_hours, 2), "total_hours": round(total, 2),
         "parent": parent, "source_checkpoint": meta["source"], "dtype": meta["dtype"],
-        "ct": ct, "delta_mem": memory_summary(folder),
+        "ct": ct, "ct_probabilistic": probabilistic_ct(folder, env_steps),
+        "delta_mem": memory_summary(folder),
         "privileged": privileged(config), "command": item["command"],
         "limits": item["limits"], "reproduce": reproduce,
     }
@@ -284,6 +306,16 @@ def _delta(item: dict) -> str:
         m = memory["mean_action"]
         text += f"; mean action {m['delta_mem']:.2f} ± {m['se']:.2f}"
     return text
+
+
+def _probabilistic(item: dict) -> str:
+    summary = item["ct_probabilistic"]
+    if summary is None:
+        return "not measured"
+    p = summary["dropout_probability"]
+    return (f"{_ct(summary['sampled_actions'])}, mean action "
+            f"{_ct(summary['mean_action'])} (the third episode's expert flips with "
+            f"probability {p * 1800:.3g}/1800 per step instead of leaving at the half)")
 
 
 def _setting(item: dict) -> str:
@@ -360,6 +392,7 @@ def render_card(item: dict[str, Any], index: dict[str, Any]) -> str:
               "mean ± std over worlds:", "",
               f"- sampled actions (the README's mode): {_ct(item['ct']['sampled_actions'])}",
               f"- mean action: {_ct(item['ct']['mean_action'])}",
+              f"- in the paper's probabilistic setting: {_probabilistic(item)}",
               f"- Delta_mem: {_delta(item)}", ""]
     if item["reproduce"]:
         r = item["reproduce"]

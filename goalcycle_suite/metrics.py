@@ -7,6 +7,13 @@ the expert present all episode ("no" dropout), never ("full") and for the first 
 ("half"). An independent agent scores CT ~ 0, a pure follower ~ 0.75, and an agent that
 follows and then remembers ~ 1.
 
+`measure_ct(..., dropout="probabilistic")` measures the same formula in the paper's
+probabilistic setting: the third episode's expert flips between visible and hidden with
+the task's `dropout_probability` at every step (20/1800 by default, the paper's ADR
+start) instead of leaving at the half; A_half is then that episode's score, and a
+follower without memory keeps about the share of its following that the expert stays
+visible for.
+
 Beside CT, `CTResult.retention` says how much of what the expert brings an agent keeps
 once the expert has gone (the paper's memorisation; the paper gives no such number): the
 ratio (A_half - A_solo) / (A_full - A_solo) of the scores over the steps after the half
@@ -63,7 +70,9 @@ class SeedResult:
 
 @dataclasses.dataclass(frozen=True)
 class CTResult:
-    """CT averaged over seeds (the paper's uniform average over tasks), with the parts."""
+    """CT averaged over seeds (the paper's uniform average over tasks), with the parts;
+    `dropout` is the third episode's scheme ("half", or "probabilistic": then `half` is
+    that episode's score)."""
 
     ct: float
     expert: float
@@ -71,6 +80,7 @@ class CTResult:
     solo: float
     half: float
     per_seed: tuple[SeedResult, ...]
+    dropout: str = "half"
 
     @property
     def ct_std(self) -> float:
@@ -139,13 +149,13 @@ def run_episode(make_actor, task: str, seed: int, task_kwargs: Mapping[str, Any]
     return EpisodeScores(players[0].score, expert, actor.score)
 
 
-def _seed_result(make_actor, task, seed, task_kwargs) -> SeedResult:
+def _seed_result(make_actor, task, seed, task_kwargs, dropout="half") -> SeedResult:
     kwargs = dict(task_kwargs or {})
     kwargs.setdefault("coplayer", "bot")
     # The same seed gives the same world, game and bot in all three episodes.
     full = run_episode(make_actor, task, seed, {**kwargs, "dropout": "no"})
     solo = run_episode(make_actor, task, seed, {**kwargs, "dropout": "full"})
-    half = run_episode(make_actor, task, seed, {**kwargs, "dropout": "half"})
+    half = run_episode(make_actor, task, seed, {**kwargs, "dropout": dropout})
     expert = full.expert
     if expert <= 0:
         raise ValueError(f"task {task!r} seed {seed}: the expert scored {expert}; CT needs E > 0")
@@ -154,23 +164,31 @@ def _seed_result(make_actor, task, seed, task_kwargs) -> SeedResult:
                       full.focal_after, solo.focal_after, half.focal_after)
 
 
+CT_DROPOUTS = ("half", "probabilistic")  # the third episode's schemes measure_ct takes
+
+
 def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[int] = range(8),
-               task_kwargs: Mapping[str, Any] | None = None, workers: int = 1) -> CTResult:
-    """CT of the actors `make_actor(env)` builds, on `task`, one world per seed.
+               task_kwargs: Mapping[str, Any] | None = None, workers: int = 1,
+               dropout: str = "half") -> CTResult:
+    """CT of the actors `make_actor(env)` builds, on `task`, one world per seed; the third
+    episode's expert follows `dropout` ("half": the paper's CT; "probabilistic": the
+    paper's probabilistic setting, at the task's `dropout_probability`).
 
     `make_actor(env)` is called once per episode with the env it will play in and returns
     an Acme-style actor (observe_first, select_action, observe). With workers > 1 the
     seeds run in separate processes (make_actor must then be picklable); every episode
     is fixed by its seed, so the result does not depend on the number of workers.
     """
+    if dropout not in CT_DROPOUTS:
+        raise ValueError(f"dropout={dropout!r}: CT's third episode is one of {CT_DROPOUTS}")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one seed")
-    results = run_jobs(_seed_result, [(make_actor, task, s, task_kwargs) for s in seeds],
-                       workers, progress=False)
+    results = run_jobs(_seed_result, [(make_actor, task, s, task_kwargs, dropout)
+                                      for s in seeds], workers, progress=False)
     mean = lambda field: float(np.mean([getattr(r, field) for r in results]))
     return CTResult(ct=mean("ct"), expert=mean("expert"), full=mean("full"), solo=mean("solo"),
-                    half=mean("half"), per_seed=tuple(results))
+                    half=mean("half"), per_seed=tuple(results), dropout=dropout)
 
 
 # ---- the process pool ---------------------------------------------------------------

@@ -46,7 +46,9 @@ class EnvironmentWrapper(dm_env.Environment):
 
 # The observations GoalSensor adds: privileged readings of the hidden order, for training
 # targets and shaping (never a network input, never an evaluation's).
-GOAL_SENSOR_KEYS = ("next_goal", "next_goal_known", "next_goal_colour", "paying_goal_distance")
+GOAL_SENSOR_KEYS = ("next_goal", "next_goal_known", "next_goal_colour", "paying_goal_distance",
+                    "recent_goal_colours")
+RECENT_GOALS = 3  # entries "recent_goal_colours" names: in 4-goal games they fix the next
 
 
 class GoalSensor(EnvironmentWrapper):
@@ -56,14 +58,19 @@ class GoalSensor(EnvironmentWrapper):
     is), "next_goal_colour" () int32, that goal's index in dimensions.GOAL_PALETTE (-1
     until the direction is fixed), and "paying_goal_distance" () float32, metres to the
     nearest goal whose entry would pay now. Like the AVATAR sensor they read the game's hidden state: loss
-    targets and shaping only."""
+    targets and shaping only. Beside them "recent_goal_colours" (RECENT_GOALS,) int32:
+    the colours (palette indices) of the player's own last RECENT_GOALS entries, most
+    recent first, -1 for entries not yet made (GoalCycleTask.recent_goal_colours): what the
+    player saw itself, read from the game's state, also a loss target only."""
 
     def _with_goals(self, timestep):
         offset, known, distance = self._env.task.goal_sensor(self._env.physics)
         observation = {**timestep.observation, "next_goal": offset,
                        "next_goal_known": np.float32(known),
                        "next_goal_colour": np.int32(self._env.task.next_goal_colour()),
-                       "paying_goal_distance": np.float32(distance)}
+                       "paying_goal_distance": np.float32(distance),
+                       "recent_goal_colours": self._env.task.recent_goal_colours(
+                           count=RECENT_GOALS)}
         return timestep._replace(observation=observation)
 
     def reset(self):
@@ -77,4 +84,6 @@ class GoalSensor(EnvironmentWrapper):
                 "next_goal": specs.Array((3,), np.float32, "next_goal"),
                 "next_goal_known": specs.Array((), np.float32, "next_goal_known"),
                 "next_goal_colour": specs.Array((), np.int32, "next_goal_colour"),
-                "paying_goal_distance": specs.Array((), np.float32, "paying_goal_distance")}
+                "paying_goal_distance": specs.Array((), np.float32, "paying_goal_distance"),
+                "recent_goal_colours": specs.Array((RECENT_GOALS,), np.int32,
+                                                   "recent_goal_colours")}

@@ -204,6 +204,10 @@ class GoalCycleTask(composer.Task):
         for avatar, pos, yaw in zip(self._avatars, layout.spawn_positions, layout.spawn_yaws):
             avatar.reset(physics, pos, yaw)
         self._game_states = [game.PlayerGameState() for _ in self._avatars]
+        # Each player's goal entries this episode, as palette indices of the entered
+        # goal's colour then (recent_goal_colours; a relocation moves the colours).
+        self._entered_colours: list[list[int]] = [[] for _ in self._avatars]
+        self._last_entered = np.full(self.num_players, -1)
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
         self._containing = np.full(self.num_players, -1)  # the next step's buffer
@@ -289,6 +293,10 @@ class GoalCycleTask(composer.Task):
             for p in np.flatnonzero((current >= 0) & (current != self._inside)):
                 reward, self._game_states[p] = game.enter_goal(
                     self._game_states[p], int(current[p]), self._layout.orders)
+                if current[p] != self._last_entered[p]:  # a re-entry is not progress
+                    self._entered_colours[p].append(
+                        int(self._layout.goal_color_ids[current[p]]))
+                    self._last_entered[p] = current[p]
                 self._scores[p] += reward
                 rewards[p] = reward
                 if p == 0:
@@ -393,6 +401,20 @@ class GoalCycleTask(composer.Task):
         self._check_player(player)
         goal = game.next_goal(self._game_states[player], self._layout.orders)
         return -1 if goal is None else int(self._layout.goal_color_ids[goal])
+
+    def recent_goal_colours(self, player: int = 0, count: int = 3) -> np.ndarray:
+        """The palette indices (dimensions.GOAL_PALETTE) of the colours of the last
+        `count` goals player `player` entered this episode, the most recent first, -1
+        where it has entered fewer (re-entering the goal just left does not count again,
+        as the game does not): what the player itself saw (no hidden order is in it),
+        read from the game's state for a training target (wrappers.GoalSensor)."""
+        self._check_player(player)
+        if count < 1:
+            raise ValueError(f"count={count!r} must be >= 1")
+        out = np.full(count, -1, dtype=np.int32)
+        entered = self._entered_colours[player][-count:][::-1]
+        out[:len(entered)] = entered
+        return out
 
     def player_observation(self, physics, player: int) -> dict[str, np.ndarray]:
         """Player `player`'s observation in the current state, with the keys, shapes and

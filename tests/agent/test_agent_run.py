@@ -362,6 +362,26 @@ def test_held_out_ct_evaluates_on_another_setting_when_asked(trained, tmp_path, 
         assert named in capsys.readouterr().err
 
 
+def test_held_out_ct_in_the_probabilistic_setting_has_its_own_file(trained, capsys):
+    from agent_mpo import held_out_ct
+    from goalcycle_suite.metrics import measure_ct
+    logdir = str(trained[0])
+    assert held_out_ct.main([logdir, "--seeds", "1", "--dropout", "probabilistic",
+                             "--set", "task.dropout_probability=0.05"]) == 0
+    # Its own default file: never ct.json, and never read as the run's training CT.
+    result = json.loads(open(os.path.join(logdir, "ct_probabilistic.json")).read())
+    assert result["dropout"] == "probabilistic" and result["own_setting"] is False
+    assert result["task_kwargs"]["dropout_probability"] == 0.05
+    direct = measure_ct(agent_mpo.actor_factory(logdir, deterministic=True), "four_goals",
+                        seeds=[900_000_000], task_kwargs=result["task_kwargs"],
+                        dropout="probabilistic")
+    assert result["mean_action"]["half"] == pytest.approx(direct.half)
+    assert result["mean_action"]["retention"] is None  # the expert never leaves for good
+    assert "CT (probabilistic)" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="dropout='full'"):
+        held_out_ct.held_out_ct(logdir, seeds=1, dropout="full")
+
+
 def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):
     logdir, rows, (_, _, config, counters), _ = trained
     saved = counters["orchestrator"]

@@ -233,13 +233,16 @@ def test_the_fade_takes_the_shaping_linearly_to_zero():
     assert SMOKE.replace(shaping_scale=0.2).shaping_scale_at(10 ** 9) == 0.2
     assert get_config("paper").shaping_scale == 0 and get_config("paper").next_goal_weight == 0
     assert get_config("paper").solo_practice_share == 0
+    assert get_config("paper").recent_goals_weight == 0
     assert {"shaping_scale", "shaping_fade_start", "shaping_fade_end"} <= RESUME_CHANGEABLE
     assert "next_goal_weight" not in RESUME_CHANGEABLE   # it shapes the checkpoint
+    assert "recent_goals_weight" not in RESUME_CHANGEABLE
 
 
 @pytest.mark.parametrize("changes, message", [
     ({"shaping_scale": -1.0}, "shaping_scale=-1.0 must be >= 0"),
     ({"next_goal_weight": float("nan")}, "next_goal_weight=nan must be >= 0"),
+    ({"recent_goals_weight": -0.5}, "recent_goals_weight=-0.5 must be >= 0"),
     ({"next_goal_scale": 0.0}, "next_goal_scale=0.0 must be > 0"),
     ({"next_goal_target": "angle"}, r"next_goal_target='angle' is not one of \['position', 'colour'\]"),
     ({"shaping_fade_start": 10, "shaping_fade_end": 5}, "shaping_fade_end=5"),
@@ -294,7 +297,7 @@ def _learner(config, seed=0):
     return Learner(networks, replay, seed=seed), replay
 
 
-def _fill(replay, config, known, colour=-1):
+def _fill(replay, config, known, colour=-1, recent=(-1, -1, -1)):
     rng = np.random.default_rng(0)
     adder = make_adder(replay, config)
     for i in range(config.sequence_length * 4):
@@ -303,7 +306,8 @@ def _fill(replay, config, known, colour=-1):
                        "avatar_visible": np.float32(0.0),
                        "next_goal": np.array([3.0, -2.0, 0.0], np.float32),
                        "next_goal_known": np.float32(known),
-                       "next_goal_colour": np.int32(colour)}
+                       "next_goal_colour": np.int32(colour),
+                       "recent_goal_colours": np.array(recent, np.int32)}
         adder.add(observation, i == 0, np.zeros((2, config.core_size), np.float32),
                   rng.standard_normal(5).astype(np.float32), -3.0, 0.0, 1.0)
 
@@ -337,6 +341,48 @@ def test_the_colour_target_learns_the_next_goals_colour_and_ignores_unknown_labe
     assert np.mean(losses[-10:]) < 0.9 * losses[0]
     assert float(steps[0]["next_goal_accuracy"]) < 0.5
     assert float(steps[-1]["next_goal_accuracy"]) == 1.0
+
+
+def test_the_sensor_names_the_players_own_last_entries_most_recent_first():
+    entered = []   # the colours of the goals the oracle entered, in order
+    last = None
+    for env, timestep in _sensed_episode(steps=900):
+        task = env.task
+        goal = task._game_states[0].last_goal
+        if goal is not None and goal != last:  # a new goal entered (a re-entry is not)
+            entered.append(int(task.layout.goal_color_ids[goal]))
+        last = goal
+        expected = (entered[::-1] + [-1, -1, -1])[:3]
+        np.testing.assert_array_equal(timestep.observation["recent_goal_colours"], expected)
+        assert timestep.observation["recent_goal_colours"].dtype == np.int32
+    assert len(entered) > 6   # the oracle cycles: every slot is exercised
+    with pytest.raises(ValueError, match="count=0 must be >= 1"):
+        env.task.recent_goal_colours(count=0)
+
+
+def test_the_recent_goals_head_learns_each_slot_and_masks_entries_not_made():
+    config = SMOKE.replace(recent_goals_weight=1.0)
+    assert config.privileged_goal_signals   # the training world carries the goal sensor
+    learner, replay = _learner(config)
+    belief = jnp.zeros((1, config.core_size))
+    assert learner.networks.recent_goals(learner.state.params, belief).shape == (1, 3, 8)
+    assert "next_goal" not in learner.state.params
+    _fill(replay, config, known=0.0, recent=(-1, -1, -1))   # no entry yet: nothing to learn
+    metrics = learner.step()
+    assert float(metrics["recent_goals_loss"]) == 0.0
+    # Its gradient norm alone is a diagnostic too (every diagnostics_period steps).
+    diagnosed = [learner.step() for _ in range(config.diagnostics_period)][-1]
+    assert float(diagnosed["grad_norm/recent_goals"]) == 0.0   # masked: no gradient
+    learner, replay = _learner(config)
+    _fill(replay, config, known=0.0, recent=(2, 6, -1))     # two entries made
+    steps = [learner.step() for _ in range(300)]
+    losses = [float(m["recent_goals_loss"]) for m in steps]
+    # A fresh head is uniform over 8 colours on each of the 2 slots made (summed).
+    assert losses[0] == pytest.approx(2 * np.log(8), abs=0.5)
+    assert np.mean(losses[-10:]) < losses[0] - 0.6   # measured: 4.14 to 2.84
+    # Right on one slot of the two within 50 steps (measured), from none.
+    assert float(steps[0]["recent_goals_accuracy"]) == 0.0
+    assert float(steps[-1]["recent_goals_accuracy"]) >= 0.5
 
 
 def test_the_masked_cross_entropy_is_the_mean_over_all_steps_of_the_known_ones():

@@ -136,6 +136,10 @@ def test_an_index_built_from_run_folders(make_smoke_checkpoint, tmp_path):
                _held_out(steps, [903], [9], own=False))
     _write(results / "child" / "held_out" / "ct_more.json", _held_out(300, [901, 904],
                                                                        [0.7, 0.9]))
+    # The paper's probabilistic setting: reported beside CT, never counted in it.
+    _write(results / "child" / "ct_probabilistic.json", {
+        **_held_out(300, [905, 906], [0.3, 0.5], own=False), "dropout": "probabilistic",
+        "task_kwargs": {"coplayer": "bot", "dropout_probability": 20 / 1800}})
     _write(results / "child" / "warm_start.json",
            {"checkpoint": "../parent/checkpoint_0000000000.safetensors", "env_steps": 100})
     _write(results / "child" / "memory" / "memory.json", {"measurements": {
@@ -165,10 +169,17 @@ def test_an_index_built_from_run_folders(make_smoke_checkpoint, tmp_path):
     assert child["delta_mem"]["sampled_actions"] == {"delta_mem": 1.5, "se": 0.5, "worlds": 3}
     assert "mean_action" not in child["delta_mem"]
     assert shipped.entry("parent", str(results))["delta_mem"] is None
+    probabilistic = child["ct_probabilistic"]
+    assert probabilistic["sampled_actions"]["ct"] == pytest.approx(0.4)
+    assert probabilistic["mean_action"]["ct"] == pytest.approx(0.5)
+    assert probabilistic["sampled_actions"]["worlds"] == 2
+    assert shipped.entry("parent", str(results))["ct_probabilistic"] is None
     assert child["reproduce"]["seed"] == 901 and child["reproduce"]["ct"] == 0.7
     card = (results / "child" / "AGENT.md").read_text()
     assert "(the best shipped agent)" in card and "0.70 ± 0.16 (3 worlds)" in card
     assert "Delta_mem: 1.50 ± 0.50 SE (3 worlds)" in card and "1. `train child`" in card
+    assert ("probabilistic setting: 0.40 ± 0.10 (2 worlds), mean action 0.50 ± 0.10 "
+            "(2 worlds) (the third episode's expert flips with probability 20/1800") in card
     actor = shipped.pretrained("best", results=str(results))
     assert isinstance(actor, Actor)
     # A hand edit of a made file, or a world measured twice with two results, is caught.

@@ -133,3 +133,31 @@ def test_retention_is_nan_where_the_expert_gains_nothing_after_the_switch():
     gained = metrics.CTResult(ct=0.0, expert=10, full=5, solo=5, half=5, per_seed=(
         dataclasses.replace(seed, full_after=4, half_after=3),))
     assert gained.retention == pytest.approx(0.5)
+
+
+def test_measure_ct_names_a_bad_third_episode():
+    with pytest.raises(ValueError, match=r"dropout='no'.*\('half', 'probabilistic'\)"):
+        metrics.measure_ct(baselines.random_policy, seeds=[0], dropout="no")
+
+
+def test_probabilistic_ct_with_no_flips_is_the_expert_all_episode(results):
+    # p = 0: the third episode's expert never leaves, so it replays the no-dropout episode.
+    r = metrics.measure_ct(baselines.follower, task="four_goals", seeds=SEEDS,
+                           task_kwargs={"dropout_probability": 0.0}, dropout="probabilistic")
+    assert r.dropout == "probabilistic" and results["follower"].dropout == "half"
+    for s, half_mode in zip(r.per_seed, results["follower"].per_seed):
+        assert s.half == s.full == half_mode.full and s.solo == half_mode.solo
+
+
+def test_probabilistic_ct_tells_remembering_from_following(results):
+    # The paper's rate (20/1800): the expert comes and goes all episode. The follower loses
+    # its trail each time the expert hides (measured: A_half 5 of A_full 28, CT 0.58);
+    # follow-and-remember cycles through the last full cycle it saw (A_half 16, CT 0.77;
+    # it waits where the visible entries left a gap in the cycle).
+    follower, remember = (metrics.measure_ct(baselines.BASELINES[name], task="four_goals",
+                                             seeds=SEEDS, dropout="probabilistic")
+                          for name in ("follower", "remember"))
+    assert follower.full == results["follower"].full  # the same first two episodes
+    assert follower.half < 0.4 * follower.full
+    assert remember.half > 2 * follower.half
+    assert remember.ct > follower.ct + 0.1
