@@ -78,7 +78,7 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     `own_setting` is false for a transfer test (`task` or `task_settings` given) and for
     the probabilistic setting."""
     from agent_mpo import actor_factory
-    from goalcycle_suite import metrics
+    from goalcycle_suite import metrics, suite
 
     if seeds < 1:
         raise ValueError(f"seeds={seeds!r} must be >= 1")
@@ -101,6 +101,8 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
            "env_steps": counters["env_steps"], "task": task, "task_kwargs": task_kwargs,
            "dropout": dropout, "own_setting": own_setting,  # what agent_mpo.plots draws
            "seeds": [first_seed, first_seed + seeds - 1]}
+    if dropout == "probabilistic":  # the per-step flip probability the episodes used
+        out["dropout_probability"] = suite.task_params(task, **task_kwargs).dropout_probability
     for mode, deterministic in (("sampled_actions", False), ("mean_action", True)):
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
                                     task, seeds=world_seeds, task_kwargs=task_kwargs,

@@ -166,7 +166,7 @@ def probabilistic_ct(folder: str, env_steps: int) -> dict[str, Any] | None:
     if result.get("dropout") != "probabilistic" or result.get("env_steps") != env_steps:
         return None
     out = {"file": "ct_probabilistic.json",
-           "dropout_probability": result["task_kwargs"]["dropout_probability"]}
+           "dropout_probability": result["dropout_probability"]}
     for mode in MODES:
         out[mode] = ct_summary({int(r["seed"]): r for r in result[mode]["per_seed"]})
     return out

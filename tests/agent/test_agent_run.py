@@ -372,6 +372,7 @@ def test_held_out_ct_in_the_probabilistic_setting_has_its_own_file(trained, caps
     result = json.loads(open(os.path.join(logdir, "ct_probabilistic.json")).read())
     assert result["dropout"] == "probabilistic" and result["own_setting"] is False
     assert result["task_kwargs"]["dropout_probability"] == 0.05
+    assert result["dropout_probability"] == 0.05
     direct = measure_ct(agent_mpo.actor_factory(logdir, deterministic=True), "four_goals",
                         seeds=[900_000_000], task_kwargs=result["task_kwargs"],
                         dropout="probabilistic")

@@ -139,7 +139,7 @@ def test_an_index_built_from_run_folders(make_smoke_checkpoint, tmp_path):
     # The paper's probabilistic setting: reported beside CT, never counted in it.
     _write(results / "child" / "ct_probabilistic.json", {
         **_held_out(300, [905, 906], [0.3, 0.5], own=False), "dropout": "probabilistic",
-        "task_kwargs": {"coplayer": "bot", "dropout_probability": 20 / 1800}})
+        "task_kwargs": {"coplayer": "bot"}, "dropout_probability": 20 / 1800})
     _write(results / "child" / "warm_start.json",
            {"checkpoint": "../parent/checkpoint_0000000000.safetensors", "env_steps": 100})
     _write(results / "child" / "memory" / "memory.json", {"measurements": {
