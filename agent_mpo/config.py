@@ -127,8 +127,10 @@ class MPOConfig:
     # The recent-goals head: beside them, an MLP of the belief classifying the colours of
     # the player's own last 3 goal entries (most recent first; a slot is masked until
     # that entry is made), cross-entropy weighted recent_goals_weight. Nothing hidden is
-    # in that target (the agent saw those entries), but it is read from the game's state:
-    # a training target only. In 4-goal games those 3 colours name the goal that pays next.
+    # in that target (the agent saw those entries), but it is read from the game's state,
+    # so it is privileged: a training target only. In 4-goal games, once the last 3
+    # entries were correct, the goal that pays next is the fourth colour: the cue
+    # "avoid the last 3 goals I entered" reads.
     recent_goals_weight: float = 0.0
     # Potential-based shaping towards the nearest goal that pays, once no co-player is
     # visible: F = k (gamma phi(s') - phi(s)), phi = -(that distance), k = shaping_scale
