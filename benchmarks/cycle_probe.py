@@ -18,6 +18,14 @@ angular error is reported separately for the steps with the expert present and f
 steps after it has left; 90 degrees is chance. A state that beats the LIDAR after the
 expert has left remembers where the cycle goes; one that does not, does not hold it
 (whatever the agent then does with it).
+
+Beside it, the same split probes the state for the cue "avoid the last 3 goals I entered":
+for each of the focal player's last 3 goal entries (most recent first: the task's
+`recent_goal_colours`, labelled once that entry is made), a linear classifier (ridge on
+one-hot colours, the most likely colour taken) of that entry's colour from the recurrent
+state, from the LIDAR alone and from no features (the most frequent colour), its test
+accuracy with the expert present and gone ("recent_goals" in the output). The most recent
+entry is often still in view; a state that beats the LIDAR on the older two keeps them.
 """
 
 from __future__ import annotations
@@ -31,11 +39,14 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from goalcycle_suite.dimensions import GOAL_PALETTE  # noqa: E402
 from goalcycle_suite.rules.game import successor  # noqa: E402
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN  # noqa: E402
 
 RIDGE = 1.0          # on standardised features
 TRAIN_SHARE = 0.75   # of the worlds
+RECENT_GOALS = 3     # the focal player's last entries the second probe classifies
+PHASES = (("expert_present", True), ("expert_gone", False))
 
 
 def next_goal_bearings(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +116,7 @@ def play(path: str, worlds: int, first_seed: int) -> list[dict]:
         switch = env.task.params.half_switch_step
         timestep = env.reset()
         actor.observe_first(timestep)
-        rows, states, lidars, present = [], [], [], []
+        rows, states, lidars, present, recent = [], [], [], [], []
         step = 0
         while not timestep.last():
             action = actor.select_action(timestep.observation)
@@ -120,25 +131,28 @@ def play(path: str, worlds: int, first_seed: int) -> list[dict]:
                 states.append(np.concatenate([s.ravel() for s in actor.core_state]))
                 lidars.append(np.asarray(timestep.observation["lidar"], np.float32).ravel())
                 present.append(step < switch)
+                recent.append(env.task.recent_goal_colours(0, RECENT_GOALS))
             timestep = env.step(action)
             actor.observe(action, timestep)
             step += 1
         labels, valid = next_goal_bearings(rows)
         episodes.append({"seed": seed, "state": np.stack(states), "lidar": np.stack(lidars),
                          "labels": labels, "valid": valid, "present": np.array(present),
+                         "recent": np.stack(recent),
                          "score": float(env.task.snapshot(env.physics).players[0].score)})
     return episodes
 
 
 def probe(episodes: list[dict]) -> dict:
-    """The test errors of the state and LIDAR probes, with the expert present and gone."""
+    """The test errors of the state and LIDAR probes, with the expert present and gone, and
+    the recent-goals probe's accuracies (recent_goals_probe)."""
     split = max(1, int(round(TRAIN_SHARE * len(episodes))))
     if split >= len(episodes):
         raise ValueError(f"{len(episodes)} worlds: the probe needs at least 2 (train and test)")
     train, test = episodes[:split], episodes[split:]
     out = {"train_worlds": [e["seed"] for e in train], "test_worlds": [e["seed"] for e in test]}
     for name in ("state", "lidar", "constant"):
-        features = lambda e: (e["state"][:, :0] if name == "constant" else e[name])
+        features = lambda e: _features(e, name)
         x = np.concatenate([features(e)[e["valid"]] for e in train])
         y = np.concatenate([e["labels"][e["valid"]] for e in train])
         if not len(y):
@@ -147,7 +161,7 @@ def probe(episodes: list[dict]) -> dict:
                              "use longer episodes or more worlds")
         model = fit_ridge(x, y)
         result = {}
-        for phase, keep in (("expert_present", True), ("expert_gone", False)):
+        for phase, keep in PHASES:
             rows = [(features(e)[e["valid"] & (e["present"] == keep)],
                      e["labels"][e["valid"] & (e["present"] == keep)]) for e in test]
             xt = np.concatenate([r[0] for r in rows])
@@ -156,6 +170,36 @@ def probe(episodes: list[dict]) -> dict:
             result[phase] = {"mean_error_degrees": float(errors.mean()) if len(errors) else None,
                              "steps": int(len(errors))}
         out[name] = result
+    out["recent_goals"] = recent_goals_probe(train, test)
+    return out
+
+
+def _features(episode: dict, name: str) -> np.ndarray:
+    return episode["state"][:, :0] if name == "constant" else episode[name]
+
+
+def recent_goals_probe(train: list[dict], test: list[dict]) -> dict:
+    """{features: {phase: {"accuracy": [per slot], "steps": [per slot]}}}: per slot of the
+    focal player's last RECENT_GOALS entries, the test accuracy of a linear classifier of
+    that entry's colour (None where the test worlds have no such step)."""
+    classes = np.eye(len(GOAL_PALETTE))
+    out = {}
+    for name in ("state", "lidar", "constant"):
+        out[name] = {phase: {"accuracy": [], "steps": []} for phase, _ in PHASES}
+        for slot in range(RECENT_GOALS):
+            made = lambda e: e["recent"][:, slot] >= 0
+            y = np.concatenate([e["recent"][made(e), slot] for e in train])
+            model = (fit_ridge(np.concatenate([_features(e, name)[made(e)] for e in train]),
+                               classes[y]) if len(y) else None)
+            for phase, keep in PHASES:
+                mask = [made(e) & (e["present"] == keep) for e in test]
+                yt = np.concatenate([e["recent"][m, slot] for e, m in zip(test, mask)])
+                accuracy = None
+                if model is not None and len(yt):
+                    xt = np.concatenate([_features(e, name)[m] for e, m in zip(test, mask)])
+                    accuracy = float(np.mean(predict(model, xt).argmax(axis=1) == yt))
+                out[name][phase]["accuracy"].append(accuracy)
+                out[name][phase]["steps"].append(int(len(yt)))
     return out
 
 
@@ -181,6 +225,12 @@ def main(argv=None) -> int:
         print(f"{name:8s}: next-goal bearing error " + ", ".join(
             f"{phase.replace('_', ' ')} {r['mean_error_degrees']:.1f} deg ({r['steps']} steps)"
             for phase, r in result[name].items() if r["mean_error_degrees"] is not None))
+    for name, phases in result["recent_goals"].items():
+        print(f"{name:8s}: colours of the last {RECENT_GOALS} entries (most recent first) "
+              "right " + ", ".join(
+                  f"{phase.replace('_', ' ')} " + " / ".join(
+                      "-" if a is None else f"{a:.0%}" for a in r["accuracy"])
+                  for phase, r in phases.items()))
     if args.out:
         with open(args.out + ".tmp", "w") as f:
             json.dump(result, f, indent=1)

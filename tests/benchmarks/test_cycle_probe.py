@@ -57,6 +57,32 @@ def test_angular_error_wraps_and_the_ridge_recovers_a_linear_bearing():
         cycle_probe.predict(shuffled, features[400:]), labels[400:]).mean() > 60.0
 
 
+def test_the_recent_goals_probe_reads_colours_the_state_holds_and_the_lidar_does_not():
+    rng = np.random.default_rng(1)
+
+    def episode(present_share=0.5, steps=300):
+        recent = rng.integers(0, 8, size=(steps, 3))
+        recent[:20, 1:] = -1                  # the older entries are not made yet
+        recent[:5, 0] = -1
+        state = np.hstack([np.eye(8)[np.maximum(recent, 0)].reshape(steps, 24),
+                           rng.standard_normal((steps, 4))])
+        return {"state": state, "lidar": rng.standard_normal((steps, 6)), "recent": recent,
+                "present": np.arange(steps) < present_share * steps}
+
+    train, test = [episode() for _ in range(3)], [episode(), episode(present_share=1.0)]
+    result = cycle_probe.recent_goals_probe(train, test)
+    for phase in ("expert_present", "expert_gone"):
+        assert min(result["state"][phase]["accuracy"]) > 0.95
+        assert max(result["lidar"][phase]["accuracy"]) < 0.3      # chance: 1 in 8
+        assert max(result["constant"][phase]["accuracy"]) < 0.3
+    assert result["state"]["expert_gone"]["steps"] == [150, 150, 150]
+    assert result["state"]["expert_present"]["steps"] == [145 + 295, 130 + 280, 130 + 280]
+    # No test step where an entry was never made: no accuracy rather than a made-up one.
+    for e in test:
+        e["recent"][:, 2] = -1
+    assert cycle_probe.recent_goals_probe(train, test)["lidar"]["expert_gone"]["accuracy"][2] is None
+
+
 def test_end_to_end_on_a_checkpoint(make_smoke_checkpoint, tmp_path, capsys):
     from agent_mpo.config import get_config
     smoke = get_config("smoke")
@@ -69,7 +95,12 @@ def test_end_to_end_on_a_checkpoint(make_smoke_checkpoint, tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["train_worlds"] == [900_000_000, 900_000_001, 900_000_002]
     assert result["test_worlds"] == [900_000_003]
-    assert set(result) >= {"state", "lidar", "constant", "scores", "command"}
+    assert set(result) >= {"state", "lidar", "constant", "recent_goals", "scores", "command"}
+    for phase in ("expert_present", "expert_gone"):
+        for name in ("state", "lidar", "constant"):
+            entry = result["recent_goals"][name][phase]
+            assert len(entry["accuracy"]) == len(entry["steps"]) == 3
+            assert all(a is None or 0.0 <= a <= 1.0 for a in entry["accuracy"])
     for name in ("state", "lidar", "constant"):
         steps = [result[name][phase]["steps"] for phase in ("expert_present", "expert_gone")]
         assert steps == [result["state"][p]["steps"] for p in ("expert_present",
