@@ -23,6 +23,10 @@ third episode's expert flips between visible and hidden at every step with the t
 `dropout_probability`, 20/1800 unless --set changes it: measure_ct's `dropout`), written
 to LOGDIR/ct_probabilistic.json by default; it is not the training CT metric, so its file
 is never an own-setting one, and it has no retention (the expert is never gone for good).
+The setting flips all episode, so a run's own `dropout_step` (the step its expert left in
+training) is left out of it. The file's `transfer` says whether --task or a --set other
+than task.dropout_probability changed the run's setting (the shipped cards report only
+one that did not).
 For the paper's full evaluation (probe tasks, recall, fidelity) use `python -m eval`.
 """
 
@@ -40,13 +44,16 @@ import numpy as np
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN as FIRST_HELD_OUT_SEED
 
 
-def evaluation_setting(path: str, task: str | None = None, task_settings: Sequence[str] = ()):
+def evaluation_setting(path: str, task: str | None = None, task_settings: Sequence[str] = (),
+                       dropout: str = "half"):
     """(agent file, task, task_kwargs) that held_out_ct evaluates: the agent at `path` (an
     exported agent or its folder, a checkpoint file, or a logdir's newest good checkpoint:
     agent_mpo.export.resolve) on the run's own task and task parameters, or on `task` with the
     parameters changed by `task_settings` (["task.world_size=20", ...], as run.py's --set
-    takes them); the bot is the expert, and measure_ct sets each episode's dropout. A bad
-    task or parameter raises ValueError or TypeError here, before any episode."""
+    takes them); the bot is the expert, and measure_ct sets each episode's dropout. For
+    `dropout="probabilistic"` the run's own dropout_step is left out (that expert flips all
+    episode). A bad task or parameter raises ValueError or TypeError here, before any
+    episode."""
     from agent_mpo import export
     from agent_mpo.config import parse_overrides
     from goalcycle_suite import suite
@@ -64,6 +71,13 @@ def evaluation_setting(path: str, task: str | None = None, task_settings: Sequen
                             **parse_overrides(list(task_settings), config))
     task_kwargs = {**config.task_kwargs(), "coplayer": "bot"}
     task_kwargs.pop("dropout", None)  # measure_ct's three episodes set it
+    if dropout == "probabilistic":
+        asked = [item for item in task_settings if item.startswith("task.dropout_step=")]
+        if asked:
+            raise ValueError(f"--set {asked[0]} with --dropout probabilistic: that setting's "
+                             "expert flips all episode, and a dropout_step would hide it for "
+                             "good after that step; leave the --set out")
+        task_kwargs.pop("dropout_step", None)  # the step the run's expert left in training
     suite.task_params(config.task, **task_kwargs)
     return checkpoint_file, config.task, task_kwargs
 
@@ -75,8 +89,9 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     "task", "task_kwargs", "dropout", "own_setting"}: measure_ct's results for the newest
     good checkpoint at `path` (trained for `env_steps`) in `evaluation_setting(path, task,
     task_settings)`, the third episode's expert following `dropout` (measure_ct's);
-    `own_setting` is false for a transfer test (`task` or `task_settings` given) and for
-    the probabilistic setting."""
+    `transfer` is true when `task` or a setting other than task.dropout_probability is
+    given; `own_setting` is false for a transfer test and for the probabilistic setting
+    (which leaves out the run's dropout_step: its expert flips all episode)."""
     from agent_mpo import actor_factory
     from goalcycle_suite import metrics, suite
 
@@ -87,10 +102,14 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
     if dropout not in metrics.CT_DROPOUTS:
         raise ValueError(f"dropout={dropout!r}: CT's third episode is one of "
                          f"{metrics.CT_DROPOUTS}")
+    # A transfer test changes where the run is measured; the probabilistic setting's own
+    # parameter, its flip probability, does not.
+    transfer = task is not None or any(
+        not item.startswith("task.dropout_probability=") for item in task_settings)
     # Own setting: the training CT metric on the run's worlds (what agent_mpo.plots and
     # the shipped index read), not a transfer test.
-    own_setting = task is None and not task_settings and dropout == "half"
-    checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings)
+    own_setting = not transfer and not task_settings and dropout == "half"
+    checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings, dropout)
     world_seeds = range(first_seed, first_seed + seeds)
     from agent_mpo import export
     meta = export.resolve(checkpoint_file)[1]
@@ -100,6 +119,7 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
            **({"agent": os.path.basename(checkpoint_file)} if meta["export"] else {}),
            "env_steps": counters["env_steps"], "task": task, "task_kwargs": task_kwargs,
            "dropout": dropout, "own_setting": own_setting,  # what agent_mpo.plots draws
+           "transfer": transfer,
            "seeds": [first_seed, first_seed + seeds - 1]}
     if dropout == "probabilistic":  # the per-step flip probability the episodes used
         out["dropout_probability"] = suite.task_params(task, **task_kwargs).dropout_probability
@@ -107,7 +127,7 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
         result = metrics.measure_ct(actor_factory(checkpoint_file, deterministic=deterministic),
                                     task, seeds=world_seeds, task_kwargs=task_kwargs,
                                     dropout=dropout)
-        retention = result.retention if dropout == "half" else float("nan")
+        retention = result.retention
         out[mode] = {"ct": result.ct, "ct_std": result.ct_std, "expert": result.expert,
                      "full": result.full, "solo": result.solo, "half": result.half,
                      # JSON has no NaN: null where the expert gained nothing after the
@@ -148,7 +168,7 @@ def main(argv=None) -> int:
     if args.first_seed < 0:
         parser.error(f"--first-seed={args.first_seed} must be >= 0")
     try:
-        evaluation_setting(args.path, args.task, args.task_settings)
+        evaluation_setting(args.path, args.task, args.task_settings, args.dropout)
     except (ValueError, TypeError) as error:  # a bad --task or --set
         parser.error(str(error))
     result = held_out_ct(args.path, args.seeds, args.first_seed, args.task,

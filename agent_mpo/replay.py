@@ -19,6 +19,8 @@ import threading
 
 import numpy as np
 
+from goalcycle_suite.wrappers import RECENT_GOALS
+
 FIELDS = {
     # name: (per-step shape, dtype)
     "lidar": ((14, 14, 9), np.float16),
@@ -29,8 +31,8 @@ FIELDS = {
     "next_goal": ((3,), np.float32),
     "next_goal_known": ((), np.float32),
     "next_goal_colour": ((), np.int32),    # its palette index (-1: not fixed)
-    # The colours of the player's own last 3 entries (wrappers.GoalSensor; -1: none yet).
-    "recent_goal_colours": ((3,), np.int32),
+    # The colours of the player's own last entries (wrappers.GoalSensor; -1: none yet).
+    "recent_goal_colours": ((RECENT_GOALS,), np.int32),
     "is_first": ((), np.bool_),
     "action": ((5,), np.float32),          # the pre-tanh Gaussian sample u
     "behaviour_log_prob": ((), np.float32),
@@ -41,7 +43,7 @@ FIELDS = {
 
 
 _NO_NEXT_GOAL = np.zeros(3, np.float32)
-_NO_RECENT_GOALS = np.full(3, -1, np.int32)
+_NO_RECENT_GOALS = np.full(RECENT_GOALS, -1, np.int32)
 
 
 class SequenceReplay:

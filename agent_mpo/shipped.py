@@ -158,12 +158,14 @@ def training_hours(rows: list[dict], upto: int | None = None) -> float:
 def probabilistic_ct(folder: str, env_steps: int) -> dict[str, Any] | None:
     """CT in the paper's probabilistic setting per acting mode (held_out_ct --dropout
     probabilistic: ct_probabilistic.json in the run folder), with the flip probability;
-    None when none measured the parameters at `env_steps`."""
+    None when none measured the parameters at `env_steps` in the run's own task (a
+    transfer test is not the run's figure)."""
     path = os.path.join(folder, "ct_probabilistic.json")
     if not os.path.isfile(path):
         return None
     result = _read_json(path)
-    if result.get("dropout") != "probabilistic" or result.get("env_steps") != env_steps:
+    if (result.get("dropout") != "probabilistic" or result.get("env_steps") != env_steps
+            or result.get("transfer") is not False):
         return None
     out = {"file": "ct_probabilistic.json",
            "dropout_probability": result["dropout_probability"]}

@@ -42,10 +42,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from goalcycle_suite.dimensions import GOAL_PALETTE  # noqa: E402
 from goalcycle_suite.rules.game import successor  # noqa: E402
 from goalcycle_suite.seeds import HELD_OUT_SEED_MIN  # noqa: E402
+from goalcycle_suite.wrappers import RECENT_GOALS  # noqa: E402  (entries probed)
 
 RIDGE = 1.0          # on standardised features
 TRAIN_SHARE = 0.75   # of the worlds
-RECENT_GOALS = 3     # the focal player's last entries the second probe classifies
 PHASES = (("expert_present", True), ("expert_gone", False))
 
 

@@ -10,9 +10,9 @@ follows and then remembers ~ 1.
 `measure_ct(..., dropout="probabilistic")` measures the same formula in the paper's
 probabilistic setting: the third episode's expert flips between visible and hidden with
 the task's `dropout_probability` at every step (20/1800 by default, the paper's ADR
-start) instead of leaving at the half; A_half is then that episode's score, and a
-follower without memory keeps about the share of its following that the expert stays
-visible for.
+start) all episode instead of leaving at the half; A_half is then that episode's score.
+A follower without memory loses the trail each time the expert hides and finds it again
+only by chance, so it keeps much less than the share of steps the expert is visible for.
 
 Beside CT, `CTResult.retention` says how much of what the expert brings an agent keeps
 once the expert has gone (the paper's memorisation; the paper gives no such number): the
@@ -104,7 +104,10 @@ class CTResult:
     @property
     def retention(self) -> float:
         """(A_half - A_solo) / (A_full - A_solo) over the steps after the switch, from
-        the means over seeds; NaN where the expert's presence gained nothing there."""
+        the means over seeds; NaN where the expert's presence gained nothing there, and in
+        the probabilistic setting (its expert is never gone for good)."""
+        if self.dropout != "half":
+            return float("nan")
         gain = self.full_after - self.solo_after
         return (self.half_after - self.solo_after) / gain if gain > 0 else float("nan")
 
@@ -172,7 +175,8 @@ def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[i
                dropout: str = "half") -> CTResult:
     """CT of the actors `make_actor(env)` builds, on `task`, one world per seed; the third
     episode's expert follows `dropout` ("half": the paper's CT; "probabilistic": the
-    paper's probabilistic setting, at the task's `dropout_probability`).
+    paper's probabilistic setting, at the task's `dropout_probability` all episode, so
+    `task_kwargs` may not set a dropout_step).
 
     `make_actor(env)` is called once per episode with the env it will play in and returns
     an Acme-style actor (observe_first, select_action, observe). With workers > 1 the
@@ -181,6 +185,12 @@ def measure_ct(make_actor: Callable, task: str = "five_goals", seeds: Iterable[i
     """
     if dropout not in CT_DROPOUTS:
         raise ValueError(f"dropout={dropout!r}: CT's third episode is one of {CT_DROPOUTS}")
+    dropout_step = (task_kwargs or {}).get("dropout_step")
+    if dropout == "probabilistic" and dropout_step is not None:
+        raise ValueError(f"task_kwargs dropout_step={dropout_step!r} with dropout="
+                         "'probabilistic': the probabilistic setting's expert flips all "
+                         "episode, and a dropout_step would hide it for good after that "
+                         "step; leave dropout_step out (None)")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one seed")

@@ -207,7 +207,6 @@ class GoalCycleTask(composer.Task):
         # Each player's goal entries this episode, as palette indices of the entered
         # goal's colour then (recent_goal_colours; a relocation moves the colours).
         self._entered_colours: list[list[int]] = [[] for _ in self._avatars]
-        self._last_entered = np.full(self.num_players, -1)
         self._scores = np.zeros(self.num_players)
         self._inside = np.full(self.num_players, -1)
         self._containing = np.full(self.num_players, -1)  # the next step's buffer
@@ -291,12 +290,11 @@ class GoalCycleTask(composer.Task):
         if entries:
             rewards = np.zeros(self.num_players)
             for p in np.flatnonzero((current >= 0) & (current != self._inside)):
+                goal, previous = int(current[p]), self._game_states[p].last_goal
                 reward, self._game_states[p] = game.enter_goal(
-                    self._game_states[p], int(current[p]), self._layout.orders)
-                if current[p] != self._last_entered[p]:  # a re-entry is not progress
-                    self._entered_colours[p].append(
-                        int(self._layout.goal_color_ids[current[p]]))
-                    self._last_entered[p] = current[p]
+                    self._game_states[p], goal, self._layout.orders)
+                if goal != previous:  # a re-entry is not progress
+                    self._entered_colours[p].append(int(self._layout.goal_color_ids[goal]))
                 self._scores[p] += reward
                 rewards[p] = reward
                 if p == 0:

@@ -371,6 +371,7 @@ def test_held_out_ct_in_the_probabilistic_setting_has_its_own_file(trained, caps
     # Its own default file: never ct.json, and never read as the run's training CT.
     result = json.loads(open(os.path.join(logdir, "ct_probabilistic.json")).read())
     assert result["dropout"] == "probabilistic" and result["own_setting"] is False
+    assert result["transfer"] is False  # its flip probability is the setting's own parameter
     assert result["task_kwargs"]["dropout_probability"] == 0.05
     assert result["dropout_probability"] == 0.05
     direct = measure_ct(agent_mpo.actor_factory(logdir, deterministic=True), "four_goals",
@@ -381,6 +382,31 @@ def test_held_out_ct_in_the_probabilistic_setting_has_its_own_file(trained, caps
     assert "CT (probabilistic)" in capsys.readouterr().out
     with pytest.raises(ValueError, match="dropout='full'"):
         held_out_ct.held_out_ct(logdir, seeds=1, dropout="full")
+    # A step after which the flipping expert would be gone for good is refused, naming it,
+    # before any episode; a changed task parameter makes it a transfer test.
+    with pytest.raises(SystemExit):
+        held_out_ct.main([logdir, "--seeds", "1", "--dropout", "probabilistic",
+                          "--set", "task.dropout_step=50"])
+    assert "task.dropout_step=50 with --dropout probabilistic" in capsys.readouterr().err
+    assert held_out_ct.held_out_ct(logdir, seeds=1, task_settings=["task.world_size=18"],
+                                   dropout="probabilistic")["transfer"] is True
+
+
+def test_probabilistic_ct_leaves_out_the_runs_own_leaving_step(trained, tmp_path):
+    # A run whose expert left at a fixed step in training: its probabilistic CT flips all
+    # episode, as the setting says, instead of hiding the expert for good after that step.
+    from agent_mpo import builder, checkpoint, export, held_out_ct
+    source = final_checkpoint(str(trained[0]))[0]
+    config = checkpoint.read_metadata(source)["config"]
+    state, config, counters = checkpoint.load(
+        source, builder.state_template(builder.make_networks(config)))
+    config = config.replace(task_overrides=config.task_overrides + (("dropout_step", 40),))
+    exported = export.write(str(tmp_path / "agent.safetensors"), state, config, counters,
+                            source=source)
+    _, _, half_kwargs = held_out_ct.evaluation_setting(exported)
+    assert half_kwargs["dropout_step"] == 40  # the half setting keeps the run's switch
+    _, _, kwargs = held_out_ct.evaluation_setting(exported, dropout="probabilistic")
+    assert "dropout_step" not in kwargs
 
 
 def test_training_ct_is_measured_per_task_set_and_the_orchestrator_is_checkpointed(trained):

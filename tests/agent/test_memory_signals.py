@@ -360,6 +360,24 @@ def test_the_sensor_names_the_players_own_last_entries_most_recent_first():
         env.task.recent_goal_colours(count=0)
 
 
+def test_a_re_entry_of_the_goal_just_left_is_not_a_new_entry():
+    env = suite.load("goalcycle", "four_goals", task_kwargs={"random": 5, "coplayer": "bot"})
+    env.reset()
+    task = env.task
+    colour = lambda goal: int(task.layout.goal_color_ids[goal])
+    none = np.full(task.num_players, -1)
+
+    def enter(goal):  # the focal player steps into `goal`, then out of it
+        task._score_goal_entries(np.where(np.arange(task.num_players) == 0, goal, -1), 1)
+        task._score_goal_entries(none, 0)
+
+    for goal in (0, 0, 1, 1, 1, 0):
+        enter(goal)
+    np.testing.assert_array_equal(task.recent_goal_colours(count=4),
+                                  [colour(0), colour(1), colour(0), -1])
+    env.close()
+
+
 def test_the_recent_goals_head_learns_each_slot_and_masks_entries_not_made():
     config = SMOKE.replace(recent_goals_weight=1.0)
     assert config.privileged_goal_signals   # the training world carries the goal sensor
@@ -380,9 +398,9 @@ def test_the_recent_goals_head_learns_each_slot_and_masks_entries_not_made():
     # A fresh head is uniform over 8 colours on each of the 2 slots made (summed).
     assert losses[0] == pytest.approx(2 * np.log(8), abs=0.5)
     assert np.mean(losses[-10:]) < losses[0] - 0.6   # measured: 4.14 to 2.84
-    # Right on one slot of the two within 50 steps (measured), from none.
-    assert float(steps[0]["recent_goals_accuracy"]) == 0.0
-    assert float(steps[-1]["recent_goals_accuracy"]) >= 0.5
+    # Right on at least one slot of the two within 50 steps (measured), from chance.
+    accuracy = [float(m["recent_goals_accuracy"]) for m in steps]
+    assert accuracy[-1] >= 0.5 and np.mean(accuracy[-10:]) > np.mean(accuracy[:10])
 
 
 def test_the_masked_cross_entropy_is_the_mean_over_all_steps_of_the_known_ones():
@@ -400,14 +418,17 @@ def test_the_masked_cross_entropy_is_the_mean_over_all_steps_of_the_known_ones()
     assert float(losses.masked_cross_entropy(logits, labels, np.zeros((4, 3), bool))) == 0.0
 
 
-def test_a_warm_start_adds_the_head_to_a_checkpoint_without_one(make_smoke_checkpoint, tmp_path):
+@pytest.mark.parametrize("head, weight", [("next_goal", "next_goal_weight"),
+                                          ("recent_goals", "recent_goals_weight")])
+def test_a_warm_start_adds_the_head_to_a_checkpoint_without_one(make_smoke_checkpoint, tmp_path,
+                                                                 head, weight):
     source = make_smoke_checkpoint(tmp_path / "source", 0.1)
-    config = SMOKE.replace(next_goal_weight=1.0)
+    config = SMOKE.replace(**{weight: 1.0})
     networks = Networks(config, 5)
     key = jax.random.PRNGKey(0)
     template = jax.eval_shape(lambda k: init_state(networks, k), key)
     fresh = jax.device_get(jax.jit(init_state, static_argnums=0)(networks, key))
-    with pytest.raises(checkpoint.CheckpointError, match="missing array .*next_goal"):
+    with pytest.raises(checkpoint.CheckpointError, match=f"missing array .*{head}"):
         checkpoint.restore(str(tmp_path / "refused"), template, warm_start=source)
     state, _, _, _ = checkpoint.restore(str(tmp_path / "new"), template, warm_start=source,
                                         fresh=lambda: fresh)
@@ -415,10 +436,9 @@ def test_a_warm_start_adds_the_head_to_a_checkpoint_without_one(make_smoke_check
         source, jax.eval_shape(lambda k: init_state(Networks(SMOKE, 5), k), key))
     np.testing.assert_array_equal(state.params["torso"]["encoder"]["conv"]["kernel"],
                                   source_state.params["torso"]["encoder"]["conv"]["kernel"])
-    jax.tree.map(np.testing.assert_array_equal, state.params["next_goal"],
-                 fresh.params["next_goal"])
+    jax.tree.map(np.testing.assert_array_equal, state.params[head], fresh.params[head])
     # Only an added head may come from the fresh state: other missing arrays still fail.
-    bigger = SMOKE.replace(core_size=SMOKE.core_size * 2, next_goal_weight=1.0)
+    bigger = SMOKE.replace(core_size=SMOKE.core_size * 2, **{weight: 1.0})
     big_networks = Networks(bigger, 5)
     with pytest.raises(checkpoint.CheckpointError, match="expected"):
         checkpoint.restore(str(tmp_path / "bigger"),

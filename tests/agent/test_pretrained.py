@@ -139,7 +139,12 @@ def test_an_index_built_from_run_folders(make_smoke_checkpoint, tmp_path):
     # The paper's probabilistic setting: reported beside CT, never counted in it.
     _write(results / "child" / "ct_probabilistic.json", {
         **_held_out(300, [905, 906], [0.3, 0.5], own=False), "dropout": "probabilistic",
-        "task_kwargs": {"coplayer": "bot"}, "dropout_probability": 20 / 1800})
+        "transfer": False, "task_kwargs": {"coplayer": "bot"},
+        "dropout_probability": 20 / 1800})
+    # ... and a transfer test in that setting (another task) is not the agent's figure.
+    _write(results / "parent" / "ct_probabilistic.json", {
+        **_held_out(100, [905], [0.9], own=False), "dropout": "probabilistic",
+        "transfer": True, "task": "five_goals", "dropout_probability": 20 / 1800})
     _write(results / "child" / "warm_start.json",
            {"checkpoint": "../parent/checkpoint_0000000000.safetensors", "env_steps": 100})
     _write(results / "child" / "memory" / "memory.json", {"measurements": {
@@ -169,6 +174,7 @@ def test_an_index_built_from_run_folders(make_smoke_checkpoint, tmp_path):
     assert child["delta_mem"]["sampled_actions"] == {"delta_mem": 1.5, "se": 0.5, "worlds": 3}
     assert "mean_action" not in child["delta_mem"]
     assert shipped.entry("parent", str(results))["delta_mem"] is None
+    assert shipped.entry("parent", str(results))["ct_probabilistic"] is None
     probabilistic = child["ct_probabilistic"]
     assert probabilistic["sampled_actions"]["ct"] == pytest.approx(0.4)
     assert probabilistic["mean_action"]["ct"] == pytest.approx(0.5)

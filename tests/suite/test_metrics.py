@@ -133,11 +133,20 @@ def test_retention_is_nan_where_the_expert_gains_nothing_after_the_switch():
     gained = metrics.CTResult(ct=0.0, expert=10, full=5, solo=5, half=5, per_seed=(
         dataclasses.replace(seed, full_after=4, half_after=3),))
     assert gained.retention == pytest.approx(0.5)
+    # In the probabilistic setting the expert is never gone for good: no retention.
+    flipping = dataclasses.replace(gained, dropout="probabilistic")
+    assert flipping.retention != flipping.retention
 
 
 def test_measure_ct_names_a_bad_third_episode():
     with pytest.raises(ValueError, match=r"dropout='no'.*\('half', 'probabilistic'\)"):
         metrics.measure_ct(baselines.random_policy, seeds=[0], dropout="no")
+
+
+def test_probabilistic_ct_refuses_a_step_that_hides_the_expert_for_good():
+    with pytest.raises(ValueError, match=r"dropout_step=450 with dropout='probabilistic'"):
+        metrics.measure_ct(baselines.random_policy, task="four_goals", seeds=[0],
+                           task_kwargs={"dropout_step": 450}, dropout="probabilistic")
 
 
 def test_probabilistic_ct_with_no_flips_is_the_expert_all_episode(results):
