@@ -71,8 +71,8 @@ def load_training_env(config: MPOConfig, assignment: Assignment):
 
 def with_training_signals(env, config: MPOConfig, assignment: Assignment):
     """`env` with the PRIVILEGED goal readings (wrappers.GoalSensor) when the config's
-    next-goal head, recent-goals head or shaping needs them, and the set's shaping (agent_mpo.shaping) when
-    assignment.shaping_scale > 0; `env` itself otherwise."""
+    next-goal head, recent-goals head or shaping needs them, and the set's shaping
+    (agent_mpo.shaping) when assignment.shaping_scale > 0; `env` itself otherwise."""
     if not config.privileged_goal_signals:
         return env
     from goalcycle_suite.wrappers import GoalSensor

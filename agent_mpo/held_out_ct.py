@@ -108,7 +108,7 @@ def held_out_ct(path: str, seeds: int = 8, first_seed: int = FIRST_HELD_OUT_SEED
         not item.startswith("task.dropout_probability=") for item in task_settings)
     # Own setting: the training CT metric on the run's worlds (what agent_mpo.plots and
     # the shipped index read), not a transfer test.
-    own_setting = not transfer and not task_settings and dropout == "half"
+    own_setting = task is None and not task_settings and dropout == "half"
     checkpoint_file, task, task_kwargs = evaluation_setting(path, task, task_settings, dropout)
     world_seeds = range(first_seed, first_seed + seeds)
     from agent_mpo import export
