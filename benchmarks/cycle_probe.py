@@ -26,6 +26,10 @@ one-hot colours, the most likely colour taken) of that entry's colour from the r
 state, from the LIDAR alone and from no features (the most frequent colour), its test
 accuracy with the expert present and gone ("recent_goals" in the output). The most recent
 entry is often still in view; a state that beats the LIDAR on the older two keeps them.
+For an agent trained with the recent-goals head (config.recent_goals_weight > 0), the
+head's own prediction of each entry's colour from the belief is scored on the same test
+steps beside them ("head"): what the agent's training taught it, where the linear probe
+says what a readout could learn.
 """
 
 from __future__ import annotations
@@ -109,6 +113,7 @@ def play(path: str, worlds: int, first_seed: int) -> list[dict]:
 
     checkpoint_file, task, task_kwargs = evaluation_setting(path)
     actor = load_actor(checkpoint_file, deterministic=False)
+    has_head = actor.networks.config.recent_goals_weight > 0
     episodes = []
     for seed in range(first_seed, first_seed + worlds):
         env = suite.load("goalcycle", task, task_kwargs={**task_kwargs, "dropout": "half",
@@ -116,7 +121,7 @@ def play(path: str, worlds: int, first_seed: int) -> list[dict]:
         switch = env.task.params.half_switch_step
         timestep = env.reset()
         actor.observe_first(timestep)
-        rows, states, lidars, present, recent = [], [], [], [], []
+        rows, states, lidars, present, recent, beliefs = [], [], [], [], [], []
         step = 0
         while not timestep.last():
             action = actor.select_action(timestep.observation)
@@ -132,14 +137,20 @@ def play(path: str, worlds: int, first_seed: int) -> list[dict]:
                 lidars.append(np.asarray(timestep.observation["lidar"], np.float32).ravel())
                 present.append(step < switch)
                 recent.append(env.task.recent_goal_colours(0, RECENT_GOALS))
+                beliefs.append(actor.belief)
             timestep = env.step(action)
             actor.observe(action, timestep)
             step += 1
         labels, valid = next_goal_bearings(rows)
-        episodes.append({"seed": seed, "state": np.stack(states), "lidar": np.stack(lidars),
-                         "labels": labels, "valid": valid, "present": np.array(present),
-                         "recent": np.stack(recent),
-                         "score": float(env.task.snapshot(env.physics).players[0].score)})
+        episode = {"seed": seed, "state": np.stack(states), "lidar": np.stack(lidars),
+                   "labels": labels, "valid": valid, "present": np.array(present),
+                   "recent": np.stack(recent),
+                   "score": float(env.task.snapshot(env.physics).players[0].score)}
+        if has_head:  # the head's most likely colour per entry, (decisions, RECENT_GOALS)
+            logits = actor.networks.recent_goals(actor.params, np.stack(beliefs))
+            episode["head"] = np.asarray(logits).argmax(axis=-1)
+        episodes.append(episode)
+        env.close()
     return episodes
 
 
@@ -171,6 +182,8 @@ def probe(episodes: list[dict]) -> dict:
                              "steps": int(len(errors))}
         out[name] = result
     out["recent_goals"] = recent_goals_probe(train, test)
+    if all("head" in e for e in episodes):
+        out["recent_goals"]["head"] = head_accuracy(test)
     return out
 
 
@@ -200,6 +213,22 @@ def recent_goals_probe(train: list[dict], test: list[dict]) -> dict:
                     accuracy = float(np.mean(predict(model, xt).argmax(axis=1) == yt))
                 out[name][phase]["accuracy"].append(accuracy)
                 out[name][phase]["steps"].append(int(len(yt)))
+    return out
+
+
+def head_accuracy(test: list[dict]) -> dict:
+    """{phase: {"accuracy": [per slot], "steps": [per slot]}}: how often the recent-goals
+    head's prediction (each episode's "head") names the colour of the focal player's entry
+    in that slot, over the test steps where the entry was made (None where there is none),
+    as recent_goals_probe scores its classifiers."""
+    out = {phase: {"accuracy": [], "steps": []} for phase, _ in PHASES}
+    for slot in range(RECENT_GOALS):
+        for phase, keep in PHASES:
+            masks = [(e["recent"][:, slot] >= 0) & (e["present"] == keep) for e in test]
+            right = np.concatenate([e["head"][m, slot] == e["recent"][m, slot]
+                                    for e, m in zip(test, masks)])
+            out[phase]["accuracy"].append(float(right.mean()) if len(right) else None)
+            out[phase]["steps"].append(int(len(right)))
     return out
 
 

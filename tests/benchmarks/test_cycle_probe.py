@@ -83,6 +83,15 @@ def test_the_recent_goals_probe_reads_colours_the_state_holds_and_the_lidar_does
     assert cycle_probe.recent_goals_probe(train, test)["lidar"]["expert_gone"]["accuracy"][2] is None
 
 
+def test_the_heads_own_prediction_is_scored_on_the_entries_made():
+    recent = np.array([[3, -1, -1], [3, 5, -1], [4, 3, 5], [4, 3, 5]])
+    head = np.array([[3, 0, 0], [2, 5, 0], [4, 3, 1], [4, 0, 1]])
+    present = np.array([True, True, False, False])
+    result = cycle_probe.head_accuracy([{"recent": recent, "head": head, "present": present}])
+    assert result["expert_present"] == {"accuracy": [0.5, 1.0, None], "steps": [2, 1, 0]}
+    assert result["expert_gone"] == {"accuracy": [1.0, 0.5, 0.0], "steps": [2, 2, 2]}
+
+
 def test_end_to_end_on_a_checkpoint(make_smoke_checkpoint, tmp_path, capsys):
     from agent_mpo.config import get_config
     smoke = get_config("smoke")
@@ -111,6 +120,17 @@ def test_end_to_end_on_a_checkpoint(make_smoke_checkpoint, tmp_path, capsys):
                 assert 0.0 <= entry["mean_error_degrees"] <= 180.0
             else:
                 assert entry["mean_error_degrees"] is None
+    assert "head" not in result["recent_goals"]   # no recent-goals head in this agent
     with pytest.raises(SystemExit):
         cycle_probe.main([logdir, "--worlds", "1"])
     assert "--worlds=1 must be >= 2" in capsys.readouterr().err
+    # An agent with the head: its own predictions, scored on the probe's test steps.
+    logdir = make_smoke_checkpoint(tmp_path / "head", 0.1,
+                                   config=config.replace(recent_goals_weight=1.0))
+    assert cycle_probe.main([logdir, "--worlds", "3", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    head = result["recent_goals"]["head"]
+    for phase in ("expert_present", "expert_gone"):
+        assert head[phase]["steps"] == result["recent_goals"]["state"][phase]["steps"]
+        assert all(a is None or 0.0 <= a <= 1.0 for a in head[phase]["accuracy"])
+    assert "head    : colours of the last 3 entries" in capsys.readouterr().out
