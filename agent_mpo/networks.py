@@ -39,6 +39,7 @@ import numpy as np
 
 from agent_mpo.config import MPOConfig
 from goalcycle_suite.dimensions import GOAL_PALETTE
+from goalcycle_suite.wrappers import RECENT_GOALS
 
 Params = Any
 Carry = tuple[jax.Array, jax.Array]  # (cell, hidden) for the LSTM; the MLP carries zeros
@@ -258,14 +259,20 @@ class CriticHead(nn.Module):
         return self.from_projection(self.project(belief), action)
 
 
+def _relu_trunk(x, sizes):
+    """The auxiliary heads' shared shape: ReLU Dense layers of `sizes`, created in the
+    calling module's scope (their parameters are its Dense_0, Dense_1, ...)."""
+    for size in sizes:
+        x = nn.relu(nn.Dense(size)(x))
+    return x
+
+
 class AttentionHead(nn.Module):
     config: MPOConfig
 
     @nn.compact
     def __call__(self, belief, action):
-        x = jnp.concatenate([belief, action], axis=-1)
-        for size in self.config.attention_sizes:
-            x = nn.relu(nn.Dense(size)(x))
+        x = _relu_trunk(jnp.concatenate([belief, action], axis=-1), self.config.attention_sizes)
         return nn.Dense(3)(x)
 
 
@@ -279,9 +286,7 @@ class NextGoalHead(nn.Module):
 
     @nn.compact
     def __call__(self, belief):
-        x = belief
-        for size in self.config.attention_sizes:
-            x = nn.relu(nn.Dense(size)(x))
+        x = _relu_trunk(belief, self.config.attention_sizes)
         outputs = 3 if self.config.next_goal_target == "position" else len(GOAL_PALETTE)
         return nn.Dense(outputs)(x)
 
@@ -295,10 +300,7 @@ class RecentGoalsHead(nn.Module):
 
     @nn.compact
     def __call__(self, belief):
-        from goalcycle_suite.wrappers import RECENT_GOALS
-        x = belief
-        for size in self.config.attention_sizes:
-            x = nn.relu(nn.Dense(size)(x))
+        x = _relu_trunk(belief, self.config.attention_sizes)
         logits = nn.Dense(RECENT_GOALS * len(GOAL_PALETTE))(x)
         return logits.reshape(logits.shape[:-1] + (RECENT_GOALS, len(GOAL_PALETTE)))
 
