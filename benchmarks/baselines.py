@@ -34,9 +34,10 @@ A run that was interrupted (Ctrl-C or SIGTERM save a checkpoint), or is asked fo
 steps, resumes from them; a run whose settings differ from the checkpoint's is refused.
 --eval-only measures the saved runs without training.
 
-Writes --out (JSON: every run's figures, environment steps, wall hours, steps/s, settings
-and the package versions, with MEDAL's ladder figures from --medal-dir beside) and prints
-the markdown table of docs/training.md.
+Writes --out (JSON: every run's figures, environment steps, wall hours, steps/s, settings,
+its learning curve from log.jsonl and the package versions, with MEDAL's ladder figures
+from --medal-dir beside) and prints the markdown table of docs/training.md;
+benchmarks/baseline_curves.py draws the curves of such files beside MEDAL's.
 """
 
 from __future__ import annotations
@@ -491,6 +492,18 @@ def train(stage: str, algo: str, run_dir: str, steps: int, settings: Mapping[str
     return counters
 
 
+def training_curve(run_dir: str) -> list[dict]:
+    """The run's log.jsonl as its learning curve: environment steps, training wall seconds
+    and the mean score of the last 20 training episodes, one row per log line ([] without
+    a log)."""
+    path = os.path.join(run_dir, "log.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    return [{k: r.get(k) for k in ("env_steps", "wall_seconds", "score_last_20")} for r in rows]
+
+
 def _find(env, name: str):
     while env is not None:
         if type(env).__name__ == name:
@@ -805,7 +818,8 @@ def main(argv=None) -> int:
                       "episodes": counters["episodes"], "wall_hours": hours,
                       "steps_per_second": counters["env_steps"] / max(counters["wall_seconds"], 1e-9),
                       "eval_seconds": time.time() - eval_start, "figures": figures,
-                      "settings": saved, "run_dir": run_dir}
+                      "settings": saved, "run_dir": run_dir,
+                      "curve": training_curve(run_dir)}
             results.append(result)
             print(f"{stage}/{algo}: {figure_text(stage, figures)}; {result['env_steps']:,} steps, "
                   f"{hours:.2f} h, {result['steps_per_second']:,.0f} steps/s", flush=True)
