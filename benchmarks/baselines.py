@@ -492,16 +492,18 @@ def train(stage: str, algo: str, run_dir: str, steps: int, settings: Mapping[str
     return counters
 
 
-def training_curve(run_dir: str) -> list[dict]:
+def training_curve(run_dir: str, up_to: int | None = None) -> list[dict]:
     """The run's log.jsonl as its learning curve: environment steps, training wall seconds
     and the mean score of the last 20 training episodes, one row per log line ([] without
-    a log)."""
+    a log). With `up_to` (the checkpoint's steps), only rows at or before it: a run killed
+    between checkpoints logged steps that its resumed run trains again."""
     path = os.path.join(run_dir, "log.jsonl")
     if not os.path.exists(path):
         return []
     with open(path) as f:
         rows = [json.loads(line) for line in f if line.strip()]
-    return [{k: r.get(k) for k in ("env_steps", "wall_seconds", "score_last_20")} for r in rows]
+    return [{k: r.get(k) for k in ("env_steps", "wall_seconds", "score_last_20")} for r in rows
+            if up_to is None or r["env_steps"] <= up_to]
 
 
 def _find(env, name: str):
@@ -819,7 +821,7 @@ def main(argv=None) -> int:
                       "steps_per_second": counters["env_steps"] / max(counters["wall_seconds"], 1e-9),
                       "eval_seconds": time.time() - eval_start, "figures": figures,
                       "settings": saved, "run_dir": run_dir,
-                      "curve": training_curve(run_dir)}
+                      "curve": training_curve(run_dir, up_to=counters["env_steps"])}
             results.append(result)
             print(f"{stage}/{algo}: {figure_text(stage, figures)}; {result['env_steps']:,} steps, "
                   f"{hours:.2f} h, {result['steps_per_second']:,.0f} steps/s", flush=True)

@@ -42,6 +42,8 @@ def test_a_runs_curve_is_its_log_and_empty_without_one(bl, tmp_path):
     assert bl.training_curve(str(tmp_path)) == [
         {"env_steps": 800, "wall_seconds": 30.0, "score_last_20": None},
         {"env_steps": 1600, "wall_seconds": 60.5, "score_last_20": 1.5}]
+    assert bl.training_curve(str(tmp_path), up_to=1599) == [
+        {"env_steps": 800, "wall_seconds": 30.0, "score_last_20": None}]
 
 
 def test_the_series_keeps_rows_with_a_score_in_hours(curves):
