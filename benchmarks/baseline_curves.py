@@ -22,10 +22,10 @@ import sys
 from typing import Any, Mapping, Sequence
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from agent_mpo.plots import read_log  # noqa: E402
-
-STAGE_NAMES = {"a": "solo navigation", "b": "following"}
+from baselines import STAGE_NAMES, agent_name  # noqa: E402
 COLOURS = {"ppo": "tab:blue", "sac": "tab:orange"}
 
 
@@ -58,8 +58,7 @@ def curve_series(curve: Sequence[Mapping[str, Any]]) -> tuple[list, list, list]:
 
 
 def label(result: Mapping[str, Any]) -> str:
-    return (f"sbx {result['algo'].upper()} (k={result['frame_stack']}), "
-            f"{result['env_steps'] / 1e6:.2f} M steps")
+    return f"{agent_name(result)}, {result['env_steps'] / 1e6:.2f} M steps"
 
 
 def plot_curves(results: Sequence[Mapping[str, Any]], medal_dir: str, out_png: str) -> list[str]:

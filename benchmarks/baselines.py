@@ -673,6 +673,11 @@ def _delta_mem_text(sampled, mean_action, worlds) -> str:
     return f"{text}, {worlds} worlds"
 
 
+def agent_name(result: Mapping[str, Any]) -> str:
+    """How the table and the curves name a baseline run: "sbx PPO (k=4)"."""
+    return f"sbx {result['algo'].upper()} (k={result['frame_stack']})"
+
+
 def markdown_table(results: Sequence[Mapping[str, Any]], medal: Mapping[str, Mapping[str, Any]]) -> str:
     """The table of docs/training.md: MEDAL's ladder row, then each baseline, per stage."""
     lines = ["| stage | agent | figure: sampling (mean action) | environment steps | "
@@ -695,7 +700,7 @@ def markdown_table(results: Sequence[Mapping[str, Any]], medal: Mapping[str, Map
             memory = (_delta_mem_text(f["sampled"].get("delta_mem"),
                                       f["mean_action"].get("delta_mem"), f["eval_worlds"])
                       if stage == "b" else "–")
-            lines.append(f"| {label} | sbx {r['algo'].upper()} (k={r['frame_stack']}) | "
+            lines.append(f"| {label} | {agent_name(r)} | "
                          f"{figure_text(stage, f)} | {r['env_steps'] / 1e6:.2f} M | "
                          f"{r['wall_hours']:.2f} h | {r['steps_per_second']:,.0f} | {memory} |")
     return "\n".join(lines)
